@@ -1,0 +1,68 @@
+"""The ``mcep`` command: a thin dispatcher over per-command modules.
+
+Each command lives in its own module as ``main(argv: list[str]) -> int`` and builds its own
+flags from a dataclass with tyro, so ``mcep CMD --help`` documents every flag. Modules are
+imported lazily: ``mcep --help`` must not pay for importing JAX.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+from mcep.errors import UserError
+
+# command words -> (module, function, one-line summary)
+COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
+    ("train",): ("mcep.train", "main", "train an offline RL agent (TD3BC, TD3BC-MCEP, ...)"),
+    ("evaluate",): ("mcep.evaluate", "main", "evaluate the latest checkpoint of a run"),
+    ("demo",): ("mcep.demo", "main", "make a small dataset, train TD3BC-MCEP, print scores"),
+    ("bench",): ("mcep.bench", "main", "measure update throughput at the paper's sizes"),
+    ("maze",): ("mcep.experiments.maze", "main", "the paper's toy maze (Figure 3)"),
+    ("data", "info"): ("mcep.data.cli", "info_main", "describe a D4RL file or Minari dataset"),
+    ("data", "collect"): ("mcep.collect", "collect_main", "train SAC, keep checkpoints+buffer"),
+    ("data", "make"): ("mcep.collect", "make_main", "make a D4RL-style dataset"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: mcep COMMAND [options]   (mcep COMMAND --help for its options)", ""]
+    lines.append("commands:")
+    for words, (_, _, summary) in COMMANDS.items():
+        lines.append(f"  {' '.join(words):<14} {summary}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    if argv[0] == "--version":
+        from mcep import __version__
+
+        print(__version__)
+        return 0
+    for n in (2, 1):
+        words = tuple(argv[:n])
+        if words in COMMANDS:
+            module_name, func_name, _ = COMMANDS[words]
+            rest = argv[n:]
+            break
+    else:
+        print(f"mcep: error: unknown command {' '.join(argv[:2])!r}\n", file=sys.stderr)
+        print(_usage(), file=sys.stderr)
+        return 2
+    try:
+        func = getattr(importlib.import_module(module_name), func_name)
+        return int(func(rest) or 0)
+    except UserError as err:
+        print(f"mcep: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mcep: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
