@@ -1,0 +1,73 @@
+"""The contract every base algorithm fulfils, so that MCEP (mcep.py) can wrap any of them.
+
+A base algorithm owns its critic and its target policy. Everything is a pure function over
+explicit pytrees; nothing here prints, reads files or holds state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import optax
+
+Params = Any
+State = Any
+Metrics = dict[str, jax.Array]
+
+
+class Spec(NamedTuple):
+    """What the networks need to know about the data."""
+
+    obs_dim: int
+    act_dim: int
+    max_action: float = 1.0
+
+
+class Batch(NamedTuple):
+    observations: jax.Array  # (B, obs_dim)
+    actions: jax.Array  # (B, act_dim)
+    rewards: jax.Array  # (B,)
+    next_observations: jax.Array  # (B, obs_dim)
+    dones: jax.Array  # (B,) 1.0 = terminal
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """A base offline RL algorithm as a bundle of pure functions.
+
+    ``policy_loss(actor_params, state, batch, key, strength)`` is the algorithm's policy
+    improvement objective at constraint ``strength``, evaluated against the critic held in
+    ``state`` (the *updated* base state). The base uses it for its own target policy with
+    ``target_strength``; the MCEP plug-in reuses it, with milder strengths, for evaluation
+    policies (or uses ``eval_policy_loss`` where the paper gives the evaluation policy its own
+    objective, as for AWAC).
+    """
+
+    name: str
+    strength_name: str  # "alpha", "lambda" or "eta": what the constraint knob is called
+    target_strength: float
+    default_eval_strength: float
+    init: Callable[[jax.Array, Spec], State]
+    # update(state, batch, key, step): one critic step and, when due, one target-policy step.
+    # ``step`` is the global update index, the same for every vmapped seed, so a delayed
+    # policy step stays a real ``lax.cond`` under vmap instead of becoming a select.
+    update: Callable[[State, Batch, jax.Array, jax.Array], tuple[State, Metrics]]
+    init_actor: Callable[[jax.Array, Spec], Params]
+    actor_optimizer: optax.GradientTransformation
+    policy_loss: Callable[..., tuple[jax.Array, Metrics]]
+    # Is a policy step due at global update index ``step`` (policy delay)?
+    policy_update_due: Callable[[jax.Array], jax.Array]
+    target_actor: Callable[[State], Params]
+    # Parameters a deployed policy needs: an actor plus, e.g., the critic for Q-based selection.
+    deploy_params: Callable[[State, Params], Params]
+    # act(deploy_params, obs (B, obs_dim), key) -> actions (B, act_dim); deterministic ones
+    # ignore the key.
+    act: Callable[[Params, jax.Array, jax.Array], jax.Array]
+    eval_policy_loss: Callable[..., tuple[jax.Array, Metrics]] | None = None
+    # Evaluation policies start from the target policy's initial weights (AWAC's code does).
+    eval_init_from_target: bool = False
+    uses_state_normalization: bool = False
+    config: Any = None

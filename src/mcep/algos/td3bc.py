@@ -1,0 +1,177 @@
+"""TD3+BC (Fujimoto & Gu, 2021) as the MCEP authors ran it (REFERENCE.md, paper eq. 10).
+
+Critic: clipped double-Q with TD3 target smoothing. Target policy: deterministic actor with
+loss  -lambda * Q1(s, pi(s)) + mean((pi(s) - a)^2),  lambda = alpha / stop_grad(mean|Q1|).
+Policy and target networks update every ``policy_delay`` critic steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from mcep.algos.base import Algorithm, Batch, Params, Spec
+from mcep.nets import Critic, CriticEnsemble, DeterministicActor
+
+
+@dataclass(frozen=True)
+class TD3BCConfig:
+    """TD3+BC hyper-parameters (paper Table 6; defaults are the authors')."""
+
+    actor_lr: float = 3e-4
+    """Adam learning rate of the target policy (and, unless overridden, evaluation policies)."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the twin critics."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes of the actors and critics."""
+    discount: float = 0.99
+    """Discount factor gamma."""
+    tau: float = 0.005
+    """Soft target-update rate for the critic and target-policy target networks."""
+    policy_noise: float = 0.2
+    """Std of the TD3 smoothing noise added to the target action."""
+    noise_clip: float = 0.5
+    """Clip of the TD3 smoothing noise."""
+    policy_delay: int = 2
+    """Policies (and target networks) update once every this many critic steps."""
+    q_normalizer: Literal["policy", "data"] = "policy"
+    """lambda's denominator: mean|Q1(s, pi(s))| as in the authors' code ("policy"), or
+    mean|Q1(s, a_data)| as the paper's text writes it ("data")."""
+    normalize_states: bool = True
+    """Standardise observations with the dataset's mean and std (+1e-3)."""
+
+
+class TD3BCState(NamedTuple):
+    critic: Params
+    critic_target: Params
+    critic_opt: optax.OptState
+    actor: Params
+    actor_target: Params
+    actor_opt: optax.OptState
+
+
+def first_critic(critic_params: Params) -> Params:
+    """Q1's parameters out of a CriticEnsemble's stacked parameters."""
+    inner = critic_params["params"]["VmapCritic_0"]
+    return {"params": jax.tree.map(lambda x: x[0], inner)}
+
+
+def soft_update(target: Params, online: Params, tau: float) -> Params:
+    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+def make_td3bc(cfg: TD3BCConfig, alpha_target: float = 2.5) -> Algorithm:
+    actor_opt = optax.adam(cfg.actor_lr)
+    critic_opt = optax.adam(cfg.critic_lr)
+    critic_net = CriticEnsemble(cfg.hidden, num=2)
+    q1_net = Critic(cfg.hidden)
+
+    def actor_net(spec: Spec) -> DeterministicActor:
+        return DeterministicActor(spec.act_dim, cfg.hidden, spec.max_action)
+
+    # The act dimension is fixed by init; actor modules are rebuilt from the parameter shapes.
+    def _actor(params: Params) -> DeterministicActor:
+        act_dim = params["params"]["MLP_0"][f"Dense_{len(cfg.hidden)}"]["bias"].shape[-1]
+        return DeterministicActor(act_dim, cfg.hidden)
+
+    def init_actor(key: jax.Array, spec: Spec) -> Params:
+        return actor_net(spec).init(key, jnp.zeros((1, spec.obs_dim)))
+
+    def init(key: jax.Array, spec: Spec) -> TD3BCState:
+        k_actor, k_critic = jax.random.split(key)
+        actor = init_actor(k_actor, spec)
+        critic = critic_net.init(
+            k_critic, jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
+        )
+        return TD3BCState(
+            critic=critic,
+            critic_target=critic,
+            critic_opt=critic_opt.init(critic),
+            actor=actor,
+            actor_target=actor,
+            actor_opt=actor_opt.init(actor),
+        )
+
+    def act(actor_params: Params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
+        return _actor(actor_params).apply(actor_params, obs)
+
+    def critic_loss(critic_params, state: TD3BCState, batch: Batch, key):
+        noise = jnp.clip(
+            cfg.policy_noise * jax.random.normal(key, batch.actions.shape),
+            -cfg.noise_clip,
+            cfg.noise_clip,
+        )
+        next_action = jnp.clip(act(state.actor_target, batch.next_observations) + noise, -1, 1)
+        next_q = critic_net.apply(state.critic_target, batch.next_observations, next_action)
+        target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_q.min(axis=0)
+        q = critic_net.apply(critic_params, batch.observations, batch.actions)
+        # Mean squared TD error, averaged over both critics (eq. 2).
+        loss = jnp.mean((q - jax.lax.stop_gradient(target)) ** 2)
+        return loss, {"critic_loss": loss, "q_mean": q[0].mean()}
+
+    def policy_loss(actor_params, state: TD3BCState, batch: Batch, key, strength):
+        pi = act(actor_params, batch.observations)
+        q1_params = first_critic(state.critic)
+        q_pi = q1_net.apply(q1_params, batch.observations, pi)
+        if cfg.q_normalizer == "policy":
+            scale = jnp.abs(q_pi).mean()
+        else:
+            scale = jnp.abs(q1_net.apply(q1_params, batch.observations, batch.actions)).mean()
+        lmbda = strength / jax.lax.stop_gradient(scale)
+        bc = jnp.mean((pi - batch.actions) ** 2)
+        loss = -lmbda * q_pi.mean() + bc  # eq. 10
+        return loss, {"actor_loss": loss, "bc_loss": bc}
+
+    def policy_update_due(step: jax.Array) -> jax.Array:
+        # TD3 counts updates from 1: the first policy step comes after ``policy_delay`` critic
+        # steps.
+        return (step + 1) % cfg.policy_delay == 0
+
+    def update(state: TD3BCState, batch: Batch, key: jax.Array, step: jax.Array):
+        grads, info = jax.grad(critic_loss, has_aux=True)(state.critic, state, batch, key)
+        updates, c_opt = critic_opt.update(grads, state.critic_opt, state.critic)
+        state = state._replace(critic=optax.apply_updates(state.critic, updates), critic_opt=c_opt)
+
+        def policy_step(state: TD3BCState):
+            grads, pinfo = jax.grad(policy_loss, has_aux=True)(
+                state.actor, state, batch, key, alpha_target
+            )
+            updates, a_opt = actor_opt.update(grads, state.actor_opt, state.actor)
+            actor = optax.apply_updates(state.actor, updates)
+            state = state._replace(
+                actor=actor,
+                actor_opt=a_opt,
+                actor_target=soft_update(state.actor_target, actor, cfg.tau),
+                critic_target=soft_update(state.critic_target, state.critic, cfg.tau),
+            )
+            return state, pinfo["actor_loss"]
+
+        def no_policy_step(state: TD3BCState):
+            return state, jnp.zeros((), jnp.float32)
+
+        state, actor_loss = jax.lax.cond(
+            policy_update_due(step), policy_step, no_policy_step, state
+        )
+        return state, {**info, "actor_loss": actor_loss}
+
+    return Algorithm(
+        name="td3bc",
+        strength_name="alpha",
+        target_strength=alpha_target,
+        default_eval_strength=10.0,
+        init=init,
+        update=update,
+        init_actor=init_actor,
+        actor_optimizer=actor_opt,
+        policy_loss=policy_loss,
+        policy_update_due=policy_update_due,
+        target_actor=lambda state: state.actor,
+        deploy_params=lambda state, actor: actor,
+        act=act,
+        uses_state_normalization=cfg.normalize_states,
+        config=cfg,
+    )

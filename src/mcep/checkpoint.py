@@ -1,0 +1,77 @@
+"""Save and restore pytrees exactly (npz of leaves named by their tree paths), atomically."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+_META = "__meta__"
+
+
+def _names(tree: Any) -> list[str]:
+    paths = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return [jax.tree_util.keystr(p) for p, _ in paths]
+
+
+def atomic_write_bytes(path: Path, write) -> None:
+    """Run ``write(fileobj)`` into a temp file beside ``path``, then rename it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save(path: Path, tree: Any, meta: dict | None = None) -> None:
+    leaves = jax.tree.leaves(tree)
+    arrays = {name: np.asarray(leaf) for name, leaf in zip(_names(tree), leaves, strict=True)}
+    arrays[_META] = np.frombuffer(json.dumps(meta or {}).encode(), dtype=np.uint8)
+    atomic_write_bytes(Path(path), lambda f: np.savez(f, **arrays))
+
+
+def load(path: Path, template: Any) -> tuple[Any, dict]:
+    """Leaves of ``template``'s structure from ``path``; shapes and dtypes must match."""
+    with np.load(path) as z:
+        meta = json.loads(z[_META].tobytes().decode())
+        treedef = jax.tree.structure(template)
+        leaves = []
+        for name, ref in zip(_names(template), jax.tree.leaves(template), strict=True):
+            if name not in z.files:
+                raise ValueError(f"{path}: checkpoint lacks {name}")
+            arr = z[name]
+            if arr.shape != np.shape(ref) or arr.dtype != np.asarray(ref).dtype:
+                raise ValueError(
+                    f"{path}: {name} has shape {arr.shape} {arr.dtype}, expected "
+                    f"{np.shape(ref)} {np.asarray(ref).dtype}"
+                )
+            leaves.append(arr)
+    return jax.tree.unflatten(treedef, leaves), meta
+
+
+_STEP = re.compile(r"step_(\d+)\.npz$")
+
+
+def list_checkpoints(directory: Path) -> list[tuple[int, Path]]:
+    """(step, path) of every checkpoint in ``directory``, oldest first."""
+    if not directory.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in directory.iterdir() if (m := _STEP.search(p.name))]
+    return sorted(found)
+
+
+def checkpoint_path(directory: Path, step: int) -> Path:
+    return directory / f"step_{step:09d}.npz"

@@ -1,0 +1,127 @@
+"""Networks shared by the algorithms: MLPs, deterministic and tanh-Gaussian actors, critics.
+
+Every module is a plain Flax linen module; parameters live in explicit pytrees owned by the
+algorithm states, so updates stay pure functions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+# The MCEP authors' code initialises every layer, outputs included, orthogonally with gain
+# sqrt(2) and zero bias (REFERENCE.md).
+def default_init(scale: float = 2.0**0.5):
+    return nn.initializers.orthogonal(scale)
+
+
+class MLP(nn.Module):
+    """Dense layers with an activation between them (none after the last)."""
+
+    features: Sequence[int]
+    activation: Callable[[jax.Array], jax.Array] = nn.relu
+    activate_final: bool = False
+    kernel_scale: float = 2.0**0.5
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i, size in enumerate(self.features):
+            x = nn.Dense(size, kernel_init=default_init(self.kernel_scale))(x)
+            if i + 1 < len(self.features) or self.activate_final:
+                x = self.activation(x)
+        return x
+
+
+class DeterministicActor(nn.Module):
+    """a = max_action * tanh(MLP(s)) (TD3, TD3+BC)."""
+
+    act_dim: int
+    hidden: Sequence[int] = (256, 256)
+    max_action: float = 1.0
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return self.max_action * jnp.tanh(MLP((*self.hidden, self.act_dim))(obs))
+
+
+class Critic(nn.Module):
+    """Q(s, a) -> scalar, one network."""
+
+    hidden: Sequence[int] = (256, 256)
+    activation: Callable[[jax.Array], jax.Array] = nn.relu
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        return MLP((*self.hidden, 1), activation=self.activation)(x)[..., 0]
+
+
+class CriticEnsemble(nn.Module):
+    """``num`` independent critics evaluated together; output shape (num, ...batch)."""
+
+    hidden: Sequence[int] = (256, 256)
+    num: int = 2
+    activation: Callable[[jax.Array], jax.Array] = nn.relu
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        ensemble = nn.vmap(
+            Critic,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num,
+        )
+        return ensemble(self.hidden, self.activation)(obs, action)
+
+
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+
+class TanhGaussianActor(nn.Module):
+    """pi(a|s) = tanh(N(mu(s), sigma(s))), state-dependent log-std clipped to [-20, 2]."""
+
+    act_dim: int
+    hidden: Sequence[int] = (256, 256)
+    log_std_min: float = LOG_STD_MIN
+    log_std_max: float = LOG_STD_MAX
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        h = MLP(self.hidden, activate_final=True)(obs)
+        mean = nn.Dense(self.act_dim, kernel_init=default_init())(h)
+        log_std = nn.Dense(self.act_dim, kernel_init=default_init())(h)
+        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+
+
+def tanh_gaussian_log_prob(
+    mean: jax.Array, log_std: jax.Array, action: jax.Array, eps: float = 1e-6
+) -> jax.Array:
+    """log pi(a|s) of a tanh-squashed Gaussian at ``action`` in (-1, 1), summed over dims.
+
+    log N(atanh a; mu, sigma) - sum log(1 - a^2); ``action`` is clipped just inside the open
+    interval so dataset actions at exactly +-1 stay finite.
+    """
+    a = jnp.clip(action, -1.0 + eps, 1.0 - eps)
+    pre = jnp.arctanh(a)
+    z = (pre - mean) / jnp.exp(log_std)
+    normal = -0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
+    return jnp.sum(normal - jnp.log(1.0 - a**2 + eps), axis=-1)
+
+
+def tanh_gaussian_sample(
+    mean: jax.Array, log_std: jax.Array, key: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """A reparameterised sample and its log-probability (stable log-det form)."""
+    std = jnp.exp(log_std)
+    pre = mean + std * jax.random.normal(key, mean.shape)
+    action = jnp.tanh(pre)
+    normal = -0.5 * ((pre - mean) / std) ** 2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
+    # log(1 - tanh(x)^2) = 2 (log 2 - x - softplus(-2x))
+    log_det = 2.0 * (jnp.log(2.0) - pre - jax.nn.softplus(-2.0 * pre))
+    return action, jnp.sum(normal - log_det, axis=-1)

@@ -1,0 +1,489 @@
+"""The training loop: compiled chunks of updates, evaluation, logging, checkpoint and resume.
+
+Updates run as ``jit(lax.scan(update))`` chunks with every seed vmapped in one program; the
+dataset lives on the device once and batches are sampled inside the compiled loop. Each seed's
+randomness is ``fold_in(seed_key, step)``, so a run resumed from a checkpoint continues exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mcep.algos.td3bc import TD3BCConfig
+from mcep.errors import UserError
+
+REWARD_SCALED_FAMILIES = ("hopper", "halfcheetah", "walker2d")
+
+
+@dataclass
+class TrainConfig:
+    """Train an offline RL agent on a dataset and evaluate every policy in its environment."""
+
+    algo: str = "td3bc-mcep"
+    """Algorithm: td3bc, td3bc-mcep (X-mcep = the MCEP plug-in around base X)."""
+    dataset: str = ""
+    """D4RL HDF5 file, Minari dataset directory, or Minari dataset id."""
+    env: str | None = None
+    """Gymnasium environment to evaluate in (default: the dataset's own env id)."""
+    steps: int = 1_000_000
+    """Total number of gradient updates."""
+    seed: int = 0
+    """Random seed (ignored when --seeds is given)."""
+    seeds: tuple[int, ...] | None = None
+    """Several seeds, trained vectorised in one process."""
+    eval_every: int = 5000
+    """Evaluate every policy (and checkpoint) every this many updates, and at the end."""
+    eval_episodes: int = 10
+    """Episodes per policy per evaluation."""
+    out: str = "runs/train"
+    """Run directory: config.json, metrics.jsonl, checkpoints/."""
+    batch_size: int = 256
+    """Transitions per update."""
+    log_every: int = 1000
+    """Write a training row (means over the last updates) every this many updates."""
+    keep_checkpoints: int = 2
+    """How many of the latest checkpoints to keep (one is written at every evaluation)."""
+    alpha_target: float | None = None
+    """TD3BC: alpha of the target policy (default 2.5)."""
+    alpha_eval: tuple[float, ...] | None = None
+    """TD3BC-MCEP: alpha of each evaluation policy, all trained at once (default 10)."""
+    eval_actor_lr: float | None = None
+    """Learning rate of the evaluation policies (default: the base's actor lr)."""
+    reward_scale: bool = True
+    """Hopper/HalfCheetah/Walker2d: r * 1000 / (max - min episode return), as the authors."""
+    progress: bool = True
+    """Show a progress bar."""
+    td3bc: TD3BCConfig = field(default_factory=TD3BCConfig)
+    """TD3BC hyper-parameters (used by td3bc and td3bc-mcep)."""
+
+    @property
+    def seed_list(self) -> tuple[int, ...]:
+        return tuple(self.seeds) if self.seeds else (self.seed,)
+
+
+@dataclass
+class ResumeConfig:
+    """Continue a killed run, or extend a finished one, from its latest checkpoint."""
+
+    resume: str
+    """Run directory to continue."""
+    steps: int | None = None
+    """New total number of updates (default: the run's own)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+def config_to_json(cfg: TrainConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def config_from_json(d: dict) -> TrainConfig:
+    d = dict(d)
+    d["td3bc"] = TD3BCConfig(**{k: tuple(v) if k == "hidden" else v for k, v in d["td3bc"].items()})
+    for k in ("seeds", "alpha_eval"):
+        if d.get(k) is not None:
+            d[k] = tuple(d[k])
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    return TrainConfig(**{k: v for k, v in d.items() if k in known})
+
+
+# ----------------------------------------------------------------------------------------------
+# data preparation
+
+
+@dataclass
+class Prepared:
+    arrays: tuple[np.ndarray, ...]  # observations, actions, rewards, next_observations, dones
+    obs_mean: np.ndarray
+    obs_std: np.ndarray
+    reward_scale: float
+
+
+def prepare_data(dataset, normalize_states: bool, scale_rewards: bool, family: str | None):
+    obs, next_obs = dataset.observations, dataset.next_observations
+    if normalize_states:
+        mean = obs.mean(axis=0).astype(np.float32)
+        std = (obs.std(axis=0) + 1e-3).astype(np.float32)
+    else:
+        mean = np.zeros(obs.shape[1], np.float32)
+        std = np.ones(obs.shape[1], np.float32)
+    scale = 1.0
+    if scale_rewards and family in REWARD_SCALED_FAMILIES and dataset.num_episodes > 0:
+        spread = float(dataset.episode_returns.max() - dataset.episode_returns.min())
+        if spread > 0:
+            scale = 1000.0 / spread
+    arrays = (
+        ((obs - mean) / std).astype(np.float32),
+        dataset.actions.astype(np.float32),
+        (dataset.rewards * scale).astype(np.float32),
+        ((next_obs - mean) / std).astype(np.float32),
+        dataset.dones.astype(np.float32),
+    )
+    return Prepared(arrays, mean, std, scale)
+
+
+# ----------------------------------------------------------------------------------------------
+# compiled chunks
+
+
+def make_chunk_fn(agent, batch_size: int, length: int):
+    """jit(f)(states, seed_keys, start_step, data) -> (states, per-seed chunk means)."""
+    import jax
+    import jax.numpy as jnp
+
+    from mcep.algos.base import Batch
+
+    def one_seed(state, seed_key, step, data):
+        n = data[0].shape[0]
+        k_sample, k_update = jax.random.split(jax.random.fold_in(seed_key, step))
+        idx = jax.random.randint(k_sample, (batch_size,), 0, n)
+        batch = Batch(*(x[idx] for x in data))
+        return agent.update(state, batch, k_update, step)
+
+    def body(carry, step):
+        states, seed_keys, data = carry
+        states, metrics = jax.vmap(one_seed, in_axes=(0, 0, None, None))(
+            states, seed_keys, step, data
+        )
+        return (states, seed_keys, data), metrics
+
+    def chunk(states, seed_keys, start, data):
+        steps = start + jnp.arange(length, dtype=jnp.int32)
+        (states, _, _), m = jax.lax.scan(body, (states, seed_keys, data), steps)
+        due = agent.base.policy_update_due(steps).astype(jnp.float32)  # (L,)
+        n_due = jnp.maximum(due.sum(), 1.0)
+        out = {
+            "critic_loss": m["critic_loss"].mean(0),
+            "q_mean": m["q_mean"].mean(0),
+            "actor_loss": (m["actor_loss"] * due[:, None]).sum(0) / n_due,
+        }
+        if "eval_actor_loss" in m:
+            out["eval_actor_loss"] = (m["eval_actor_loss"] * due[:, None, None]).sum(0) / n_due
+        return states, out
+
+    return jax.jit(chunk)
+
+
+def schedule(start: int, steps: int, log_every: int, eval_every: int) -> list[int]:
+    """Chunk boundaries after ``start``: multiples of gcd(log_every, eval_every), and ``steps``."""
+    unit = math.gcd(log_every, eval_every)
+    points = list(range((start // unit + 1) * unit, steps, unit))
+    return [*points, steps] if steps > start else []
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluation
+
+
+def make_policy_fn(agent, obs_mean, obs_std):
+    """jit(f)(stacked deploy params (P,...), obs (P, E, obs_dim), key) -> actions (P, E, A)."""
+    import jax
+
+    mean, std = jax.numpy.asarray(obs_mean), jax.numpy.asarray(obs_std)
+
+    def act_all(params, obs, key):
+        keys = jax.random.split(key, obs.shape[0])
+        return jax.vmap(agent.base.act)(params, (obs - mean) / std, keys)
+
+    return jax.jit(act_all)
+
+
+def evaluate_states(agent, states, policy_fn, env_id, episodes, seed, key):
+    """Returns (S, 1+K, E) of every seed's every policy, all episodes stepped together."""
+    import jax
+
+    from mcep.rollout import evaluate_policies
+
+    params = jax.vmap(agent.deploy_params)(states)
+    n_seeds, n_slots = jax.tree.leaves(params)[0].shape[:2]
+    flat = jax.tree.map(lambda x: x.reshape((n_seeds * n_slots, *x.shape[2:])), params)
+    calls = [0]
+
+    def act(obs):
+        calls[0] += 1
+        return np.asarray(policy_fn(flat, obs, jax.random.fold_in(key, calls[0])))
+
+    result = evaluate_policies(env_id, act, n_seeds * n_slots, episodes, seed)
+    returns = np.asarray(getattr(result, "returns", result))
+    return returns.reshape(n_seeds, n_slots, episodes)
+
+
+# ----------------------------------------------------------------------------------------------
+# the run
+
+
+class Run:
+    """Everything a training run needs, built from its config (fresh or resumed)."""
+
+    def __init__(self, cfg: TrainConfig):
+        import jax
+
+        from mcep.algos.base import Spec
+        from mcep.data import load_dataset
+        from mcep.envs import env_family, make_env
+        from mcep.envs.scores import reference_scores
+        from mcep.registry import build_agent
+
+        self.cfg = cfg
+        if not cfg.dataset:
+            raise UserError("--dataset is required (a D4RL .hdf5 file, Minari directory or id)")
+        for name in ("steps", "eval_every", "eval_episodes", "batch_size", "log_every"):
+            if getattr(cfg, name) <= 0:
+                raise UserError(
+                    f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}"
+                )
+        self.agent = build_agent(cfg.algo, cfg)
+        self.dataset = load_dataset(cfg.dataset)
+        self.env_id = cfg.env or self.dataset.env_id
+        if not self.env_id:
+            raise UserError(f"{cfg.dataset}: the dataset names no environment; pass --env ENV_ID")
+        env = make_env(self.env_id)
+        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+        env.close()
+        if (obs_dim, act_dim) != (self.dataset.obs_dim, self.dataset.act_dim):
+            raise UserError(
+                f"{cfg.dataset}: observations/actions are {self.dataset.obs_dim}/"
+                f"{self.dataset.act_dim}-dimensional but {self.env_id} expects {obs_dim}/{act_dim}"
+            )
+        family = env_family(self.env_id)
+        self.prepared = prepare_data(
+            self.dataset, self.agent.base.uses_state_normalization, cfg.reward_scale, family
+        )
+        self.ref = reference_scores(
+            self.env_id, self.dataset.ref_min_score, self.dataset.ref_max_score
+        )
+        self.spec = Spec(obs_dim, act_dim)
+        self.seeds = cfg.seed_list
+        roots = [jax.random.PRNGKey(s) for s in self.seeds]
+        self.init_keys = jax.numpy.stack([jax.random.fold_in(k, 0) for k in roots])
+        self.seed_keys = jax.numpy.stack([jax.random.fold_in(k, 1) for k in roots])
+        self.eval_keys = [jax.random.fold_in(k, 2) for k in roots]
+        self.out = Path(cfg.out)
+        self.ckpt_dir = self.out / "checkpoints"
+
+    def initial_states(self):
+        import jax
+
+        return jax.vmap(self.agent.init, in_axes=(0, None))(self.init_keys, self.spec)
+
+    def checkpoint_tree(self, states):
+        return {
+            "agent": states,
+            "obs_mean": self.prepared.obs_mean,
+            "obs_std": self.prepared.obs_std,
+        }
+
+
+def _jsonable(x: Any) -> Any:
+    return float(x) if isinstance(x, np.floating | float) else x
+
+
+class MetricsLog:
+    """metrics.jsonl, appended line by line and flushed, truncatable to a step on resume."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def truncate_after(self, step: int) -> None:
+        if not self.path.exists():
+            return
+        keep = [
+            ln for ln in self.path.read_text().splitlines() if ln and json.loads(ln)["step"] <= step
+        ]
+        self.path.write_text("".join(ln + "\n" for ln in keep))
+
+    def drop_rows(self, predicate) -> None:
+        if not self.path.exists():
+            return
+        keep = [
+            ln for ln in self.path.read_text().splitlines() if ln and not predicate(json.loads(ln))
+        ]
+        self.path.write_text("".join(ln + "\n" for ln in keep))
+
+    def write(self, rows: list[dict]) -> None:
+        with self.path.open("a") as f:
+            for row in rows:
+                f.write(json.dumps({k: _jsonable(v) for k, v in row.items()}) + "\n")
+            f.flush()
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) -> Path:
+    """Run (or continue) training; returns the run directory."""
+    import jax
+
+    from mcep import checkpoint as ckpt
+    from mcep.envs.scores import normalized_score
+
+    run = Run(cfg)
+    out, agent = run.out, run.agent
+    log = MetricsLog(out / "metrics.jsonl")
+    states = run.initial_states()
+    start = 0
+    if resume:
+        found = ckpt.list_checkpoints(run.ckpt_dir)
+        if found:
+            start, path = found[-1]
+            tree, meta = ckpt.load(path, run.checkpoint_tree(states))
+            states = tree["agent"]
+            prev_steps = int(meta.get("steps", start))
+            log.truncate_after(start)
+            unit = math.gcd(cfg.log_every, cfg.eval_every)
+            if start == prev_steps and start < cfg.steps:
+                # Extending a finished run: drop the final-step rows an uninterrupted longer
+                # run would not have written.
+                log.drop_rows(
+                    lambda r: (
+                        r["step"] == start
+                        and (
+                            ("policy" in r and start % cfg.eval_every != 0)
+                            or ("policy" not in r and start % unit != 0)
+                        )
+                    )
+                )
+        else:
+            log.truncate_after(-1)
+    else:
+        if (out / "metrics.jsonl").exists() or ckpt.list_checkpoints(run.ckpt_dir):
+            raise UserError(f"{out}: already holds a run; use --resume {out} or another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(
+        json.dumps(config_to_json(cfg), indent=2, sort_keys=True) + "\n"
+    )
+
+    data = tuple(jax.device_put(a) for a in run.prepared.arrays)
+    chunk_fns: dict[int, Any] = {}
+    policy_fn = make_policy_fn(agent, run.prepared.obs_mean, run.prepared.obs_std)
+    ref_label = run.ref.source if run.ref is not None else None
+    show = cfg.progress if progress is None else progress
+
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=cfg.steps,
+        initial=start,
+        unit="upd",
+        disable=not show,
+        file=sys.stderr,
+        dynamic_ncols=True,
+        desc=agent.name,
+    )
+    postfix: dict[str, str] = {}
+    prev = start
+    compile_s = 0.0
+    for boundary in schedule(start, cfg.steps, cfg.log_every, cfg.eval_every):
+        length = boundary - prev
+        if length not in chunk_fns:
+            chunk_fns[length] = make_chunk_fn(agent, cfg.batch_size, length)
+            t0 = time.perf_counter()
+        else:
+            t0 = None
+        states, means = chunk_fns[length](states, run.seed_keys, np.int32(prev), data)
+        means = jax.tree.map(np.asarray, means)
+        if t0 is not None:
+            compile_s += time.perf_counter() - t0
+        rows = []
+        for i, seed in enumerate(run.seeds):
+            row = {
+                "step": boundary,
+                "seed": seed,
+                "critic_loss": means["critic_loss"][i],
+                "actor_loss": means["actor_loss"][i],
+                "q_mean": means["q_mean"][i],
+            }
+            if "eval_actor_loss" in means:
+                row["eval_actor_loss"] = [float(v) for v in means["eval_actor_loss"][i]]
+            rows.append(row)
+        if boundary % cfg.log_every == 0 or boundary == cfg.steps:
+            log.write(rows)
+        bar.update(length)
+        prev = boundary
+        if boundary % cfg.eval_every == 0 or boundary == cfg.steps:
+            rows = evaluation_rows(run, states, policy_fn, boundary, normalized_score, ref_label)
+            log.write(rows)
+            for r in rows:
+                if r["seed"] == run.seeds[0]:
+                    key = "tgt" if r["policy"] == "target" else f"eval{r['strength']:g}"
+                    val = r["normalized_score"]
+                    postfix[key] = f"{val:.1f}" if val is not None else f"{r['return_mean']:.0f}"
+            bar.set_postfix(postfix)
+            save_checkpoint(run, states, boundary)
+    bar.close()
+    return out
+
+
+def evaluation_rows(run: Run, states, policy_fn, step: int, normalized_score, ref_label):
+    import jax
+
+    agent = run.agent
+    # One key per evaluation, the same whatever happened before: resuming stays exact.
+    key = jax.random.fold_in(run.eval_keys[0], step)
+    returns = evaluate_states(
+        agent, states, policy_fn, run.env_id, run.cfg.eval_episodes, seed=10_000, key=key
+    )
+    rows = []
+    for i, seed in enumerate(run.seeds):
+        for j, slot in enumerate(agent.slots):
+            r = returns[i, j]
+            score = normalized_score(float(r.mean()), run.ref)
+            rows.append(
+                {
+                    "step": step,
+                    "seed": seed,
+                    "policy": slot.role,
+                    "strength": slot.strength,
+                    "strength_name": agent.base.strength_name,
+                    "return_mean": float(r.mean()),
+                    "return_std": float(r.std()),
+                    "normalized_score": None if score is None else float(score),
+                    "reference_scores": ref_label,
+                    "episodes": int(r.shape[0]),
+                    "env_id": run.env_id,
+                }
+            )
+    return rows
+
+
+def save_checkpoint(run: Run, states, step: int) -> None:
+    from mcep import checkpoint as ckpt
+
+    path = ckpt.checkpoint_path(run.ckpt_dir, step)
+    meta = {"step": step, "steps": run.cfg.steps, "seeds": list(run.seeds), "algo": run.cfg.algo}
+    ckpt.save(path, run.checkpoint_tree(states), meta)
+    for _, old in ckpt.list_checkpoints(run.ckpt_dir)[: -max(run.cfg.keep_checkpoints, 1)]:
+        old.unlink()
+
+
+def load_run_config(directory: str | Path) -> TrainConfig:
+    path = Path(directory) / "config.json"
+    if not path.is_file():
+        raise UserError(f"{directory}: not a run directory (no config.json)")
+    try:
+        return config_from_json(json.loads(path.read_text()))
+    except (json.JSONDecodeError, TypeError, KeyError) as err:
+        raise UserError(f"{path}: unreadable run config ({err})") from None
+
+
+def main(argv: list[str]) -> int:
+    import tyro
+
+    if any(a == "--resume" or a.startswith("--resume=") for a in argv):
+        rc = tyro.cli(ResumeConfig, args=argv, prog="mcep train")
+        cfg = load_run_config(rc.resume)
+        cfg.out = rc.resume
+        if rc.steps is not None:
+            cfg.steps = rc.steps
+        out = train(cfg, resume=True, progress=rc.progress)
+    else:
+        cfg = tyro.cli(TrainConfig, args=argv, prog="mcep train")
+        out = train(cfg)
+    print(f"run written to {out}")
+    return 0
