@@ -7,19 +7,26 @@ from __future__ import annotations
 
 from typing import Any
 
+from mcep.errors import UserError
+
 
 def collect_main(argv: list[str]) -> int:
     """``mcep data collect ENV_ID --steps N --out DIR``."""
     import tyro
 
-    from mcep.collect.sac_run import CollectConfig, train_sac
+    from mcep.collect.sac_run import CollectConfig, export_policies, train_sac
 
     cfg = tyro.cli(CollectConfig, args=argv, prog="mcep data collect")
-    summary = train_sac(cfg)
-    print(
-        f"{cfg.out}: {summary['step']} steps, {summary['episodes']} episodes, "
-        f"recent return {summary['recent_return']}, last eval {summary['last_eval']}"
-    )
+    if cfg.export_only and cfg.export is None:
+        raise UserError("--export-only needs --export DIR")
+    if not cfg.export_only:
+        summary = train_sac(cfg)
+        print(
+            f"{cfg.out}: {summary['step']} steps, {summary['episodes']} episodes, "
+            f"recent return {summary['recent_return']}, last eval {summary['last_eval']}"
+        )
+    if cfg.export is not None:
+        export_policies(cfg)
     return 0
 
 

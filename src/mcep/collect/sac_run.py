@@ -79,11 +79,25 @@ class CollectConfig:
     """SAC hyper-parameters."""
     progress: bool = True
     """Show a progress bar (steps/s, recent returns)."""
+    export: Path | None = None
+    """After training, write medium.* and expert.* into EXPORT/<env-slug>/ (e.g. the package's
+    src/mcep/assets/policies); expert only once the run has reached --steps."""
+    export_only: bool = False
+    """Do not train: only export from the snapshots the run already has."""
+    expert_return: float | None = None
+    """Return that defines medium (medium_fraction of it) before the run has finished;
+    default: the final snapshot's evaluation return."""
+    medium_fraction: float = 1 / 3
+    """Medium = first snapshot whose deterministic return reaches this fraction of expert's."""
+    ref_episodes: int = 100
+    """Episodes for the exported policies' measured returns and reference scores."""
 
     def run_fields(self) -> dict[str, Any]:
         """The fields that define the run (must match to resume; ``steps`` may grow)."""
         d = dataclasses.asdict(self)
-        for k in ("out", "steps", "progress"):
+        for k in ("out", "steps", "progress", "export", "export_only", "expert_return"):
+            d.pop(k)
+        for k in ("medium_fraction", "ref_episodes"):
             d.pop(k)
         d["sac"]["hidden"] = list(d["sac"]["hidden"])
         return d
@@ -440,3 +454,78 @@ def _summary(cfg: CollectConfig, t: int, returns: list, state=None) -> dict[str,
         "last_eval": snaps[-1]["eval_return_mean"] if snaps else None,
         "state": state,
     }
+
+
+# ---------------------------------------------------------------- export
+
+
+def export_policies(cfg: CollectConfig) -> list[Path]:
+    """Pick the medium and (once finished) expert snapshots and write them to ``cfg.export``.
+
+    Expert = the snapshot at ``cfg.steps`` (the final policy, as D4RL). Medium = the first
+    snapshot whose deterministic evaluation return reaches ``medium_fraction`` of the
+    expert's return (or of ``expert_return`` when given). Each exported ``.json`` gets the
+    policy's deterministic return over ``ref_episodes`` episodes (``policy_return``) and the
+    expert's also ``ref_min_score`` / ``ref_max_score``.
+    """
+    from mcep.collect.policies import (
+        deterministic_reference,
+        env_slug,
+        load_policy,
+        numpy_policy,
+        random_reference,
+    )
+
+    assert cfg.export is not None
+    snaps = list_snapshots(cfg.out)
+    if not snaps:
+        raise UserError(f"{cfg.out}: no policy snapshots yet (policies/step_*.json)")
+    final = snaps[-1] if snaps[-1]["training_step"] >= cfg.steps else None
+    target = cfg.expert_return
+    if target is None:
+        if final is None:
+            raise UserError(
+                f"{cfg.out}: run is at step {snaps[-1]['training_step']} of {cfg.steps}; "
+                "pass --expert-return R to pick a medium policy before it finishes"
+            )
+        target = final["eval_return_mean"]
+    threshold = cfg.medium_fraction * target
+    medium = next((s for s in snaps if s["eval_return_mean"] >= threshold), None)
+    dest = Path(cfg.export) / env_slug(cfg.env_id)
+    written = []
+    picks = [("medium", medium)] + ([("expert", final)] if final is not None else [])
+    rule = {
+        "medium": f"first snapshot with deterministic eval return >= {cfg.medium_fraction:.4f}"
+        f" x {target:.1f} = {threshold:.1f}"
+        + (" (expert_return given)" if cfg.expert_return is not None else " (final policy)"),
+        "expert": f"final SAC policy at step {cfg.steps}",
+    }
+    for role, snap in picks:
+        if snap is None:
+            print(f"no snapshot reaches {threshold:.1f} yet: no {role} policy exported")
+            continue
+        stem = Path(cfg.out) / "policies" / f"step_{snap['training_step']:09d}"
+        arrays, info = load_policy(stem)
+        rets = deterministic_reference(cfg.env_id, numpy_policy(arrays, info), cfg.ref_episodes)
+        info.update(
+            role=role,
+            selection=rule[role],
+            medium_threshold=threshold,
+            policy_return=rets,
+            policy_return_episodes=cfg.ref_episodes,
+            policy_return_mode="deterministic, episode i reset with ref_seed + i",
+        )
+        if role == "expert":
+            info.update(
+                ref_max_score=rets,
+                ref_min_score=random_reference(cfg.env_id, cfg.ref_episodes),
+                ref_episodes=cfg.ref_episodes,
+            )
+        from mcep.collect.policies import REF_SEED, save_policy
+
+        info["ref_seed"] = REF_SEED
+        info.pop("weights_sha256", None)
+        save_policy(dest / role, arrays, info)
+        written.append(dest / role)
+        print(f"{dest / role}.npz: step {snap['training_step']}, return {rets:.1f} ({role})")
+    return written
