@@ -31,6 +31,7 @@ import tyro
 from mcep.collect.policies import (
     ASSETS,
     REF_SEED,
+    arrays_sha256,
     deterministic_reference,
     env_slug,
     load_policy,
@@ -298,6 +299,8 @@ def minari_id(name: str) -> str:
 
 def _policy_meta(arrays: dict[str, np.ndarray], info: dict[str, Any]) -> dict[str, Any]:
     return {
+        "policy": f"{env_slug(info['env_id'])}/{info.get('role', '?')} (SAC actor, "
+        f"step {info['training_step']}, sha256 {info['weights_sha256'][:12]})",
         "training_step": int(info["training_step"]),
         "policy_return": float(info.get("policy_return", info["eval_return_mean"])),
         "policy_weights": {k.replace("/", "."): v for k, v in arrays.items()},
@@ -308,7 +311,6 @@ def _policy_meta(arrays: dict[str, np.ndarray], info: dict[str, Any]) -> dict[st
 def _replay_rows(env_id: str, info: dict[str, Any], run: Path | None, progress: bool):
     """Replay rows [0, medium step) of the SAC run behind the medium policy."""
     from mcep.algos.sac import SACConfig
-    from mcep.collect.policies import arrays_sha256
     from mcep.collect.sac_run import CollectConfig, read_rows, row_files, train_sac
 
     step = int(info["training_step"])
@@ -407,6 +409,7 @@ def make_dataset(
             + ("" if hi is not None else " (no expert policy yet: ref_max_score missing)")
         ),
         "mcep_recipe": "D4RL locomotion recipe (mcep.collect.recipes)",
+        "arrays_sha256": arrays_sha256(rows),
     }
     metadata = {k: v for k, v in metadata.items() if v is not None}
     if kind == "random":
@@ -437,6 +440,57 @@ class MakeConfig:
     dir, re-running SAC to the medium step when it lacks them)."""
     progress: bool = True
     """Show progress bars."""
+    results: Path | None = None
+    """Also write a dataset card RESULTS/<name>.json and regenerate RESULTS/table.md."""
+
+
+def dataset_card(made: MadeDataset, command: str) -> dict[str, Any]:
+    """Summary of a made dataset: counts, returns, normalised return, the policy behind it."""
+    from mcep.envs.scores import normalized_score, reference_scores
+
+    rets = made.episode_returns
+    lo, hi = made.attrs["ref_min_score"], made.attrs["ref_max_score"]
+    ref = reference_scores(made.attrs["env_id"], lo, hi) if hi is not None else None
+    steps = made.metadata.get("training_step", 0)
+    return {
+        "name": made.name,
+        "env_id": made.attrs["env_id"],
+        "transitions": len(made),
+        "episodes": int(rets.size),
+        "return_mean": float(rets.mean()),
+        "return_std": float(rets.std()),
+        "normalized_return": None if ref is None else float(normalized_score(rets.mean(), ref)),
+        "ref_min_score": lo,
+        "ref_max_score": hi,
+        "sac_steps": np.asarray(steps).tolist(),
+        "algorithm": made.metadata.get("algorithm"),
+        "policy_return": np.asarray(made.metadata.get("policy_return")).tolist(),
+        "seed": made.attrs["seed"],
+        "arrays_sha256": made.attrs["arrays_sha256"],
+        "command": command,
+    }
+
+
+def write_results_table(results: Path) -> Path:
+    """``table.md`` from every ``*.json`` card in ``results``."""
+    import json
+
+    cards = [json.loads(p.read_text()) for p in sorted(Path(results).glob("*.json"))]
+    fmt = lambda v, f="{:.1f}": "-" if v is None else f.format(v)
+    lines = [
+        "| dataset | transitions | episodes | mean return | normalised | SAC steps | command |",
+        "|---|---:|---:|---:|---:|---:|---|",
+    ]
+    for c in cards:
+        steps = c["sac_steps"]
+        steps = " + ".join(map(str, steps)) if isinstance(steps, list) else str(steps)
+        lines.append(
+            f"| {c['name']} | {c['transitions']} | {c['episodes']} | {fmt(c['return_mean'])} | "
+            f"{fmt(c['normalized_return'])} | {steps} | `{c['command']}` |"
+        )
+    path = Path(results) / "table.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 def make_main(argv: list[str]) -> int:
@@ -454,6 +508,13 @@ def make_main(argv: list[str]) -> int:
         where = made.write_d4rl(cfg.out)
     else:
         where = made.write_minari(cfg.out)
+    if cfg.results is not None:
+        cfg.results.mkdir(parents=True, exist_ok=True)
+        command = "mcep data make " + " ".join(
+            a for a in argv if not a.startswith("--results") and a != str(cfg.results)
+        )
+        write_json(cfg.results / f"{cfg.name}.json", dataset_card(made, command))
+        write_results_table(cfg.results)
     rets = made.episode_returns
     print(
         f"{where}: {len(made)} transitions, {rets.size} episodes, "
