@@ -24,3 +24,34 @@ def mlp_forward(layers: dict, x: np.ndarray, activation=lambda h: np.maximum(h, 
         if i + 1 < len(names):
             h = activation(h)
     return h
+
+
+def write_random_d4rl(path, env_id: str = "Hopper-v5", n: int = 3000, seed: int = 0):
+    """A small uniform-random D4RL-layout file (terminals and timeouts as Gymnasium gives them)."""
+    import gymnasium as gym
+
+    from mcep.data import write_d4rl
+
+    env = gym.make(env_id)
+    rng = np.random.default_rng(seed)
+    cols: dict[str, list] = {
+        k: [] for k in ("observations", "actions", "rewards", "terminals", "timeouts")
+    }
+    obs, _ = env.reset(seed=seed)
+    episode = 0
+    while len(cols["observations"]) < n:
+        action = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+        nxt, reward, term, trunc, _ = env.step(action)
+        for k, v in zip(cols, (obs, action, reward, term, trunc), strict=True):
+            cols[k].append(v)
+        obs = nxt
+        if term or trunc:
+            episode += 1
+            obs, _ = env.reset(seed=seed + episode)
+    env.close()
+    arrays = {
+        k: np.asarray(v, np.float32 if k != "terminals" and k != "timeouts" else bool)
+        for k, v in cols.items()
+    }
+    write_d4rl(path, arrays, {"env_id": env_id})
+    return path

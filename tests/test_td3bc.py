@@ -128,8 +128,8 @@ def run_chunks(agent, n_chunks=3, length=100, seeds=(0, 1)):
     f = make_chunk_fn(agent, 64, length)
     losses = []
     for c in range(n_chunks):
-        states, m = f(states, keys, np.int32(c * length), data)
-        losses.append(np.asarray(m["critic_loss"]))
+        states, m = f(states, keys, np.int32(c * length), np.int32((c + 1) * length), data)
+        losses.append(np.asarray(m["critic_loss"]))  # per step, per seed
     return states, np.stack(losses)
 
 

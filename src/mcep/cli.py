@@ -8,7 +8,9 @@ imported lazily: ``mcep --help`` must not pay for importing JAX.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+from pathlib import Path
 
 from mcep.errors import UserError
 
@@ -43,6 +45,11 @@ def main(argv: list[str] | None = None) -> int:
 
         print(__version__)
         return 0
+    # Compiled XLA programs are cached on disk, so a second run of the same shapes starts in
+    # seconds; set MCEP_NO_COMPILE_CACHE=1 to turn it off.
+    if not os.environ.get("MCEP_NO_COMPILE_CACHE"):
+        default = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "mcep" / "xla"
+        os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(default))
     for n in (2, 1):
         words = tuple(argv[:n])
         if words in COMMANDS:

@@ -125,3 +125,104 @@ def tanh_gaussian_sample(
     # log(1 - tanh(x)^2) = 2 (log 2 - x - softplus(-2x))
     log_det = 2.0 * (jnp.log(2.0) - pre - jax.nn.softplus(-2.0 * pre))
     return action, jnp.sum(normal - log_det, axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Diffusion-QL networks. The public Diffusion-QL code keeps PyTorch's default Linear init and
+# uses Mish everywhere, so these layers reproduce both.
+
+
+class TorchDense(nn.Module):
+    """Dense layer with PyTorch's default init: kernel and bias ~ U(+-1/sqrt(fan_in))."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        fan_in = x.shape[-1]
+        bound = fan_in**-0.5
+        # variance_scaling(1/3, fan_in, uniform) is U(+-sqrt(3 * (1/3) / fan_in)).
+        kernel = self.param(
+            "kernel",
+            nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform"),
+            (fan_in, self.features),
+        )
+        bias = self.param(
+            "bias",
+            lambda k, s: jax.random.uniform(k, s, jnp.float32, -bound, bound),
+            (self.features,),
+        )
+        return x @ kernel + bias
+
+
+class TorchMLP(nn.Module):
+    """TorchDense layers with Mish between them (none after the last unless asked)."""
+
+    features: Sequence[int]
+    activation: Callable[[jax.Array], jax.Array] = jax.nn.mish
+    activate_final: bool = False
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i, size in enumerate(self.features):
+            x = TorchDense(size)(x)
+            if i + 1 < len(self.features) or self.activate_final:
+                x = self.activation(x)
+        return x
+
+
+def sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
+    """(B,) timesteps -> (B, dim): [sin(t w), cos(t w)], w_k = 10000^(-k / (dim/2 - 1))."""
+    half = dim // 2
+    freqs = jnp.exp(jnp.arange(half, dtype=jnp.float32) * -(jnp.log(10000.0) / (half - 1)))
+    arg = jnp.asarray(t, jnp.float32)[:, None] * freqs[None, :]
+    return jnp.concatenate([jnp.sin(arg), jnp.cos(arg)], axis=-1)
+
+
+class DiffusionNoiseNet(nn.Module):
+    """epsilon(x_t, t, s): Mish MLP over [x_t, time features, s]; output has x_t's size.
+
+    Time features: 16-d sinusoidal embedding -> 32 -> Mish -> 16 (Diffusion-QL's MLP).
+    """
+
+    hidden: Sequence[int] = (256, 256, 256)
+    t_dim: int = 16
+
+    @nn.compact
+    def __call__(self, x: jax.Array, t: jax.Array, obs: jax.Array) -> jax.Array:
+        temb = TorchMLP((2 * self.t_dim, self.t_dim), name="time_mlp")(
+            sinusoidal_embedding(t, self.t_dim)
+        )
+        h = jnp.concatenate([x, temb, obs], axis=-1)
+        h = TorchMLP(self.hidden, activate_final=True, name="mid")(h)
+        return TorchDense(x.shape[-1], name="final")(h)
+
+
+class MishCritic(nn.Module):
+    """Q(s, a) -> scalar: TorchMLP with Mish (Diffusion-QL's critic)."""
+
+    hidden: Sequence[int] = (256, 256, 256)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        return TorchMLP((*self.hidden, 1))(x)[..., 0]
+
+
+class MishCriticEnsemble(nn.Module):
+    """``num`` independent MishCritics evaluated together; output shape (num, ...batch)."""
+
+    hidden: Sequence[int] = (256, 256, 256)
+    num: int = 2
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        ensemble = nn.vmap(
+            MishCritic,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num,
+        )
+        return ensemble(self.hidden)(obs, action)

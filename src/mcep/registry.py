@@ -16,9 +16,30 @@ def _td3bc(cfg: Any) -> Algorithm:
     return make_td3bc(cfg.td3bc, alpha_target=alpha)
 
 
+def _awac(cfg: Any) -> Algorithm:
+    from mcep.algos.awac import make_awac
+
+    lmbda = 1.0 if cfg.lambda_target is None else cfg.lambda_target
+    return make_awac(cfg.awac, lambda_target=lmbda)
+
+
+def _dql(cfg: Any) -> Algorithm:
+    from dataclasses import replace
+
+    from mcep.algos.dql import grad_norm_for, make_dql
+
+    dql = cfg.dql
+    if dql.grad_norm is None:  # the public code's per-task value
+        dql = replace(dql, grad_norm=grad_norm_for(getattr(cfg, "dataset", "") or ""))
+    eta = 1.0 if cfg.eta_target is None else cfg.eta_target
+    return make_dql(dql, eta_target=eta)
+
+
 # base name -> (builder from the train config, name of that config's eval-strength field)
 BASES: dict[str, tuple[Callable[[Any], Algorithm], str]] = {
     "td3bc": (_td3bc, "alpha_eval"),
+    "awac": (_awac, "lambda_eval"),
+    "dql": (_dql, "eta_eval"),
 }
 
 

@@ -11,13 +11,14 @@ import dataclasses
 import json
 import math
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, get_type_hints
 
 import numpy as np
 
+from mcep.algos.awac import AWACConfig
+from mcep.algos.dql import DQLConfig
 from mcep.algos.td3bc import TD3BCConfig
 from mcep.errors import UserError
 
@@ -29,7 +30,8 @@ class TrainConfig:
     """Train an offline RL agent on a dataset and evaluate every policy in its environment."""
 
     algo: str = "td3bc-mcep"
-    """Algorithm: td3bc, td3bc-mcep (X-mcep = the MCEP plug-in around base X)."""
+    """Algorithm: td3bc, td3bc-mcep, awac, awac-mcep, dql, dql-mcep (X-mcep = the MCEP plug-in
+    around base X)."""
     dataset: str = ""
     """D4RL HDF5 file, Minari dataset directory, or Minari dataset id."""
     env: str | None = None
@@ -56,6 +58,14 @@ class TrainConfig:
     """TD3BC: alpha of the target policy (default 2.5)."""
     alpha_eval: tuple[float, ...] | None = None
     """TD3BC-MCEP: alpha of each evaluation policy, all trained at once (default 10)."""
+    lambda_target: float | None = None
+    """AWAC: lambda of the target policy's advantage weights (default 1.0)."""
+    lambda_eval: tuple[float, ...] | None = None
+    """AWAC-MCEP: lambda of each evaluation policy, all trained at once (default 0.6)."""
+    eta_target: float | None = None
+    """DQL: eta, the Q-term weight of the target policy (default 1.0)."""
+    eta_eval: tuple[float, ...] | None = None
+    """DQL-MCEP: eta of each evaluation policy, all trained at once (default 2.5)."""
     eval_actor_lr: float | None = None
     """Learning rate of the evaluation policies (default: the base's actor lr)."""
     reward_scale: bool = True
@@ -64,6 +74,10 @@ class TrainConfig:
     """Show a progress bar."""
     td3bc: TD3BCConfig = field(default_factory=TD3BCConfig)
     """TD3BC hyper-parameters (used by td3bc and td3bc-mcep)."""
+    awac: AWACConfig = field(default_factory=AWACConfig)
+    """AWAC hyper-parameters (used by awac and awac-mcep)."""
+    dql: DQLConfig = field(default_factory=DQLConfig)
+    """Diffusion-QL hyper-parameters (used by dql and dql-mcep)."""
 
     @property
     def seed_list(self) -> tuple[int, ...]:
@@ -86,14 +100,26 @@ def config_to_json(cfg: TrainConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def _dataclass_from_json(cls: type, d: dict) -> Any:
+    """``cls`` from its ``dataclasses.asdict`` JSON: nested dataclass fields are rebuilt, lists
+    become tuples again (every sequence field of these configs is a tuple), keys ``cls`` does
+    not know are dropped and missing ones take their defaults (runs older than a field)."""
+    hints = get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in d:
+            continue
+        value = d[f.name]
+        if dataclasses.is_dataclass(hints[f.name]) and isinstance(value, dict):
+            value = _dataclass_from_json(hints[f.name], value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[f.name] = value
+    return cls(**kwargs)
+
+
 def config_from_json(d: dict) -> TrainConfig:
-    d = dict(d)
-    d["td3bc"] = TD3BCConfig(**{k: tuple(v) if k == "hidden" else v for k, v in d["td3bc"].items()})
-    for k in ("seeds", "alpha_eval"):
-        if d.get(k) is not None:
-            d[k] = tuple(d[k])
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    return TrainConfig(**{k: v for k, v in d.items() if k in known})
+    return _dataclass_from_json(TrainConfig, d)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -136,7 +162,13 @@ def prepare_data(dataset, normalize_states: bool, scale_rewards: bool, family: s
 
 
 def make_chunk_fn(agent, batch_size: int, length: int):
-    """jit(f)(states, seed_keys, start_step, data) -> (states, per-seed chunk means)."""
+    """jit(f)(states, seed_keys, start, end, data) -> (states, per-step metrics).
+
+    Always a scan of ``length`` steps; steps at or past ``end`` are skipped by a ``lax.cond``.
+    Every chunk of a run, including a short last one, is therefore the same compiled program,
+    which is what makes a resumed or extended run bitwise equal to an uninterrupted one (scans
+    of different lengths are not bitwise equal on CPU).
+    """
     import jax
     import jax.numpy as jnp
 
@@ -150,25 +182,22 @@ def make_chunk_fn(agent, batch_size: int, length: int):
         return agent.update(state, batch, k_update, step)
 
     def body(carry, step):
-        states, seed_keys, data = carry
-        states, metrics = jax.vmap(one_seed, in_axes=(0, 0, None, None))(
-            states, seed_keys, step, data
-        )
-        return (states, seed_keys, data), metrics
+        states, seed_keys, data, end = carry
 
-    def chunk(states, seed_keys, start, data):
+        def run(states):
+            return jax.vmap(one_seed, in_axes=(0, 0, None, None))(states, seed_keys, step, data)
+
+        def skip(states):
+            shapes = jax.eval_shape(run, states)[1]
+            return states, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+        states, metrics = jax.lax.cond(step < end, run, skip, states)
+        return (states, seed_keys, data, end), metrics
+
+    def chunk(states, seed_keys, start, end, data):
         steps = start + jnp.arange(length, dtype=jnp.int32)
-        (states, _, _), m = jax.lax.scan(body, (states, seed_keys, data), steps)
-        due = agent.base.policy_update_due(steps).astype(jnp.float32)  # (L,)
-        n_due = jnp.maximum(due.sum(), 1.0)
-        out = {
-            "critic_loss": m["critic_loss"].mean(0),
-            "q_mean": m["q_mean"].mean(0),
-            "actor_loss": (m["actor_loss"] * due[:, None]).sum(0) / n_due,
-        }
-        if "eval_actor_loss" in m:
-            out["eval_actor_loss"] = (m["eval_actor_loss"] * due[:, None, None]).sum(0) / n_due
-        return states, out
+        (states, *_), metrics = jax.lax.scan(body, (states, seed_keys, data, end), steps)
+        return states, metrics  # per-step metrics, (length, seeds, ...)
 
     return jax.jit(chunk)
 
@@ -275,12 +304,85 @@ class Run:
 
         return jax.vmap(self.agent.init, in_axes=(0, None))(self.init_keys, self.spec)
 
+    def facts(self) -> dict:
+        """What evaluating this run later needs without re-reading the dataset."""
+        ds = self.dataset
+        return {
+            "env_id": self.env_id,
+            "obs_dim": self.spec.obs_dim,
+            "act_dim": self.spec.act_dim,
+            "reference_scores": None
+            if self.ref is None
+            else {"min": self.ref.min, "max": self.ref.max, "source": self.ref.source},
+            "reward_scale": self.prepared.reward_scale,
+            "dataset": {
+                "source": ds.source,
+                "transitions": len(ds),
+                "episodes": ds.num_episodes,
+                "return_mean": float(ds.episode_returns.mean()) if ds.num_episodes else None,
+            },
+            "slots": [list(s) for s in self.agent.slots],
+        }
+
     def checkpoint_tree(self, states):
         return {
             "agent": states,
             "obs_mean": self.prepared.obs_mean,
             "obs_std": self.prepared.obs_std,
         }
+
+
+class TrainWindow:
+    """Per-step training metrics since the last training row (saved in every checkpoint).
+
+    Rows are means over the whole window computed on the host, so a run stopped mid-window
+    and resumed writes exactly the row an uninterrupted run writes.
+    """
+
+    def __init__(self, parts: dict[str, list[np.ndarray]] | None = None):
+        self.parts: dict[str, list[np.ndarray]] = parts or {}
+
+    def add(self, metrics: dict[str, np.ndarray], length: int, due: np.ndarray) -> None:
+        for name, values in metrics.items():
+            values = values[:length]
+            if name.endswith("actor_loss"):  # only steps that took a policy step
+                values = values[due]
+            self.parts.setdefault(name, []).append(values)
+
+    def clear(self) -> None:
+        self.parts = {}
+
+    def rows(self, step: int, seeds: tuple[int, ...]) -> list[dict]:
+        means = {}
+        for name, parts in self.parts.items():
+            values = np.concatenate(parts).astype(np.float64)
+            means[name] = values.mean(axis=0) if len(values) else None
+        rows = []
+        for i, seed in enumerate(seeds):
+            row: dict[str, Any] = {"step": step, "seed": seed}
+            for name in ("critic_loss", "actor_loss", "q_mean", *sorted(means)):
+                if name in row or name not in means:
+                    continue
+                m = means[name]
+                row[name] = None if m is None else np.asarray(m[i]).tolist()
+            rows.append(row)
+        return rows
+
+    def to_json(self) -> dict:
+        out = {}
+        for name, parts in self.parts.items():
+            arr = np.concatenate(parts)
+            out[name] = {"shape": list(arr.shape), "values": arr.ravel().tolist()}
+        return out
+
+    @classmethod
+    def from_json(cls, d: dict) -> TrainWindow:
+        return cls(
+            {
+                name: [np.asarray(v["values"], np.float32).reshape(v["shape"])]
+                for name, v in d.items()
+            }
+        )
 
 
 def _jsonable(x: Any) -> Any:
@@ -327,6 +429,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
     out, agent = run.out, run.agent
     log = MetricsLog(out / "metrics.jsonl")
     states = run.initial_states()
+    window = TrainWindow()
     start = 0
     if resume:
         found = ckpt.list_checkpoints(run.ckpt_dir)
@@ -334,6 +437,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
             start, path = found[-1]
             tree, meta = ckpt.load(path, run.checkpoint_tree(states))
             states = tree["agent"]
+            window = TrainWindow.from_json(meta.get("window", {}))
             prev_steps = int(meta.get("steps", start))
             log.truncate_after(start)
             unit = math.gcd(cfg.log_every, cfg.eval_every)
@@ -358,9 +462,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
     (out / "config.json").write_text(
         json.dumps(config_to_json(cfg), indent=2, sort_keys=True) + "\n"
     )
+    (out / "run.json").write_text(json.dumps(run.facts(), indent=2, sort_keys=True) + "\n")
 
     data = tuple(jax.device_put(a) for a in run.prepared.arrays)
-    chunk_fns: dict[int, Any] = {}
+    unit = math.gcd(cfg.log_every, cfg.eval_every)
+    chunk_fn = make_chunk_fn(agent, cfg.batch_size, unit)
     policy_fn = make_policy_fn(agent, run.prepared.obs_mean, run.prepared.obs_std)
     ref_label = run.ref.source if run.ref is not None else None
     show = cfg.progress if progress is None else progress
@@ -378,32 +484,15 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
     )
     postfix: dict[str, str] = {}
     prev = start
-    compile_s = 0.0
     for boundary in schedule(start, cfg.steps, cfg.log_every, cfg.eval_every):
+        states, metrics = chunk_fn(states, run.seed_keys, np.int32(prev), np.int32(boundary), data)
         length = boundary - prev
-        if length not in chunk_fns:
-            chunk_fns[length] = make_chunk_fn(agent, cfg.batch_size, length)
-            t0 = time.perf_counter()
-        else:
-            t0 = None
-        states, means = chunk_fns[length](states, run.seed_keys, np.int32(prev), data)
-        means = jax.tree.map(np.asarray, means)
-        if t0 is not None:
-            compile_s += time.perf_counter() - t0
-        rows = []
-        for i, seed in enumerate(run.seeds):
-            row = {
-                "step": boundary,
-                "seed": seed,
-                "critic_loss": means["critic_loss"][i],
-                "actor_loss": means["actor_loss"][i],
-                "q_mean": means["q_mean"][i],
-            }
-            if "eval_actor_loss" in means:
-                row["eval_actor_loss"] = [float(v) for v in means["eval_actor_loss"][i]]
-            rows.append(row)
+        due = np.asarray(agent.base.policy_update_due(np.arange(prev, boundary)), bool)
+        window.add(jax.tree.map(np.asarray, metrics), length, due)
         if boundary % cfg.log_every == 0 or boundary == cfg.steps:
-            log.write(rows)
+            log.write(window.rows(boundary, run.seeds))
+            if boundary % cfg.log_every == 0:
+                window.clear()
         bar.update(length)
         prev = boundary
         if boundary % cfg.eval_every == 0 or boundary == cfg.steps:
@@ -415,7 +504,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
                     val = r["normalized_score"]
                     postfix[key] = f"{val:.1f}" if val is not None else f"{r['return_mean']:.0f}"
             bar.set_postfix(postfix)
-            save_checkpoint(run, states, boundary)
+            save_checkpoint(run, states, boundary, window)
     bar.close()
     return out
 
@@ -452,11 +541,17 @@ def evaluation_rows(run: Run, states, policy_fn, step: int, normalized_score, re
     return rows
 
 
-def save_checkpoint(run: Run, states, step: int) -> None:
+def save_checkpoint(run: Run, states, step: int, window: TrainWindow) -> None:
     from mcep import checkpoint as ckpt
 
     path = ckpt.checkpoint_path(run.ckpt_dir, step)
-    meta = {"step": step, "steps": run.cfg.steps, "seeds": list(run.seeds), "algo": run.cfg.algo}
+    meta = {
+        "step": step,
+        "steps": run.cfg.steps,
+        "seeds": list(run.seeds),
+        "algo": run.cfg.algo,
+        "window": window.to_json(),
+    }
     ckpt.save(path, run.checkpoint_tree(states), meta)
     for _, old in ckpt.list_checkpoints(run.ckpt_dir)[: -max(run.cfg.keep_checkpoints, 1)]:
         old.unlink()

@@ -1,0 +1,176 @@
+"""AWAC (Nair et al., 2020) and AWAC-MCEP as the MCEP authors ran them (paper eqs. 6-8).
+
+Critic: twin Q with a soft-updated target, bootstrapping from one sample of the current target
+policy at s' (no target actor, no entropy term). Target policy ~pi: tanh-Gaussian, advantage-
+weighted maximum likelihood (eq. 6)
+
+    -(w * log ~pi(a|s)).mean(),  w = min(exp(A / lambda~), 1000),
+    A = min_i Q_i(s, a) - min_i Q_i(s, a~),  a~ ~ ~pi(s),  no gradient through w.
+
+Evaluation policy pi^e: its own objective (eq. 8), with a^ a reparameterised sample of pi^e(s)
+
+    (-min(Qbar(s, a^), 10000) - lambda^e * log pi^e(a|s)).mean(),  Qbar = mean of both critics.
+
+(The paper writes -A(s, a^); the baseline term has no gradient, so the gradient is the same.)
+Everything updates every step; both actors start from identical weights; deployment is
+tanh(mean).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from mcep.algos.base import Algorithm, Batch, Params, Spec
+from mcep.nets import (
+    CriticEnsemble,
+    TanhGaussianActor,
+    tanh_gaussian_log_prob,
+    tanh_gaussian_sample,
+)
+
+
+@dataclass(frozen=True)
+class AWACConfig:
+    """AWAC(-MCEP) hyper-parameters (defaults: the MCEP authors' code)."""
+
+    actor_lr: float = 3e-5
+    """Adam learning rate of the target policy (and, unless overridden, evaluation policies)."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the twin critics."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes of the actors and critics (ReLU)."""
+    discount: float = 0.99
+    """Discount factor gamma."""
+    tau: float = 0.005
+    """Soft target-update rate of the target critics (every step)."""
+    max_weight: float = 1000.0
+    """Upper clip of the advantage weights exp(A / lambda)."""
+    eval_q_clip: float = 10000.0
+    """Upper clip of the mean critic value in the evaluation policy's loss."""
+    normalize_states: bool = False
+    """Standardise observations with the dataset's mean and std (the authors' AWAC does not)."""
+
+
+class AWACState(NamedTuple):
+    critic: Params
+    critic_target: Params
+    critic_opt: optax.OptState
+    actor: Params
+    actor_opt: optax.OptState
+
+
+def advantage_weights(adv: jax.Array, lmbda: float | jax.Array, max_weight: float) -> jax.Array:
+    """w = min(exp(A / lambda), max_weight), treated as a constant (eq. 6)."""
+    return jax.lax.stop_gradient(jnp.minimum(jnp.exp(adv / lmbda), max_weight))
+
+
+def make_awac(cfg: AWACConfig, lambda_target: float = 1.0) -> Algorithm:
+    actor_opt = optax.adam(cfg.actor_lr)
+    critic_opt = optax.adam(cfg.critic_lr)
+    critic_net = CriticEnsemble(cfg.hidden, num=2)
+
+    # The act dimension is fixed by init; actor modules are rebuilt from the parameter shapes.
+    def _actor(params: Params) -> TanhGaussianActor:
+        return TanhGaussianActor(params["params"]["Dense_0"]["bias"].shape[-1], cfg.hidden)
+
+    def dist(actor_params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return _actor(actor_params).apply(actor_params, obs)
+
+    def init_actor(key: jax.Array, spec: Spec) -> Params:
+        return TanhGaussianActor(spec.act_dim, cfg.hidden).init(key, jnp.zeros((1, spec.obs_dim)))
+
+    def init(key: jax.Array, spec: Spec) -> AWACState:
+        k_actor, k_critic = jax.random.split(key)
+        actor = init_actor(k_actor, spec)
+        critic = critic_net.init(
+            k_critic, jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
+        )
+        return AWACState(
+            critic=critic,
+            critic_target=critic,
+            critic_opt=critic_opt.init(critic),
+            actor=actor,
+            actor_opt=actor_opt.init(actor),
+        )
+
+    def act(actor_params: Params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
+        mean, _ = dist(actor_params, obs)
+        return jnp.tanh(mean)
+
+    def critic_loss(critic_params, state: AWACState, batch: Batch, key):
+        mean, log_std = dist(state.actor, batch.next_observations)
+        next_action, _ = tanh_gaussian_sample(mean, log_std, key)
+        next_q = critic_net.apply(state.critic_target, batch.next_observations, next_action)
+        target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_q.min(axis=0)
+        q = critic_net.apply(critic_params, batch.observations, batch.actions)
+        # Mean squared TD error, averaged over both critics (eq. 2).
+        loss = jnp.mean((q - jax.lax.stop_gradient(target)) ** 2)
+        return loss, {"critic_loss": loss, "q_mean": q[0].mean()}
+
+    def policy_loss(actor_params, state: AWACState, batch: Batch, key, strength):
+        mean, log_std = dist(actor_params, batch.observations)
+        a_tilde, _ = tanh_gaussian_sample(mean, log_std, key)
+        q_data = critic_net.apply(state.critic, batch.observations, batch.actions).min(axis=0)
+        v = critic_net.apply(state.critic, batch.observations, a_tilde).min(axis=0)
+        w = advantage_weights(q_data - v, strength, cfg.max_weight)
+        log_prob = tanh_gaussian_log_prob(mean, log_std, batch.actions)
+        loss = -(w * log_prob).mean()  # eq. 6
+        return loss, {"actor_loss": loss, "weight_mean": w.mean()}
+
+    def eval_policy_loss(actor_params, state: AWACState, batch: Batch, key, strength):
+        mean, log_std = dist(actor_params, batch.observations)
+        a_hat, _ = tanh_gaussian_sample(mean, log_std, key)
+        q_bar = critic_net.apply(state.critic, batch.observations, a_hat).mean(axis=0)
+        q_bar = jnp.minimum(q_bar, cfg.eval_q_clip)
+        log_prob = tanh_gaussian_log_prob(mean, log_std, batch.actions)
+        loss = (-q_bar - strength * log_prob).mean()  # eq. 8
+        return loss, {"actor_loss": loss}
+
+    def policy_update_due(step: jax.Array) -> jax.Array:
+        return step >= 0  # every update; elementwise for a vector of steps
+
+    def update(state: AWACState, batch: Batch, key: jax.Array, step: jax.Array):
+        k_critic, k_actor = jax.random.split(key)
+        grads, info = jax.grad(critic_loss, has_aux=True)(state.critic, state, batch, k_critic)
+        updates, c_opt = critic_opt.update(grads, state.critic_opt, state.critic)
+        critic = optax.apply_updates(state.critic, updates)
+        state = state._replace(critic=critic, critic_opt=c_opt)
+
+        grads, pinfo = jax.grad(policy_loss, has_aux=True)(
+            state.actor, state, batch, k_actor, lambda_target
+        )
+        updates, a_opt = actor_opt.update(grads, state.actor_opt, state.actor)
+        critic_target = jax.tree.map(
+            lambda t, o: (1.0 - cfg.tau) * t + cfg.tau * o, state.critic_target, critic
+        )
+        state = state._replace(
+            actor=optax.apply_updates(state.actor, updates),
+            actor_opt=a_opt,
+            critic_target=critic_target,
+        )
+        return state, {**info, "actor_loss": pinfo["actor_loss"]}
+
+    return Algorithm(
+        name="awac",
+        strength_name="lambda",
+        target_strength=lambda_target,
+        default_eval_strength=0.6,
+        init=init,
+        update=update,
+        init_actor=init_actor,
+        actor_optimizer=actor_opt,
+        policy_loss=policy_loss,
+        policy_update_due=policy_update_due,
+        target_actor=lambda state: state.actor,
+        deploy_params=lambda state, actor: actor,
+        act=act,
+        eval_policy_loss=eval_policy_loss,
+        eval_init_from_target=True,
+        uses_state_normalization=cfg.normalize_states,
+        config=cfg,
+    )

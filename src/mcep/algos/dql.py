@@ -1,0 +1,362 @@
+"""Diffusion Q-learning (Wang, Hunt & Zhou, 2023) as its public code runs it (REFERENCE.md).
+
+Target policy: a conditional diffusion model over actions (T = 5 denoising steps, VP beta
+schedule, epsilon prediction, x0 clipped to the action range). Its loss is
+
+    BC (epsilon MSE at a uniform t)  +  eta * ( -Q_i(s, a_pi) / stop_grad(mean|Q_j(s, a_pi)|) )
+
+with a_pi drawn through the whole reverse chain (gradients flow through it), i a random one of
+the two critics and j the other. The TD target bootstraps from an EMA copy of the actor; at
+deployment the policy samples 50 actions and picks one by softmax over min target-Q.
+
+DQL-MCEP (paper eqs. 9-10; no public code): a second diffusion actor with the same loss at
+eta^e = 2.5, trained on the same critic, never used in the TD target. Only ``policy_loss`` and
+the two strengths are needed for that; the plug-in (``mcep.mcep``) does the rest.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from mcep.algos.base import Algorithm, Batch, Params, Spec
+from mcep.nets import DiffusionNoiseNet, MishCriticEnsemble
+
+MAX_ACTION = 1.0  # the loop's action range (D4RL locomotion)
+
+
+@dataclass(frozen=True)
+class DQLConfig:
+    """Diffusion-QL hyper-parameters (defaults: the public code, MuJoCo locomotion)."""
+
+    actor_lr: float = 3e-4
+    """Adam learning rate of the diffusion actor (and, unless overridden, evaluation policies)."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the twin critics."""
+    hidden: tuple[int, ...] = (256, 256, 256)
+    """Hidden layer sizes of the noise network and of each critic (Mish)."""
+    t_dim: int = 16
+    """Size of the sinusoidal time embedding."""
+    timesteps: int = 5
+    """Number of diffusion steps T."""
+    beta_min: float = 0.1
+    """VP schedule: beta_min."""
+    beta_max: float = 10.0
+    """VP schedule: beta_max."""
+    discount: float = 0.99
+    """Discount factor gamma."""
+    tau: float = 0.005
+    """Soft target-update rate of the target critics (every step)."""
+    ema_decay: float = 0.995
+    """Decay of the EMA actor that feeds the TD target."""
+    ema_start: int = 1000
+    """The EMA actor stays at the initial weights before this update index."""
+    ema_every: int = 5
+    """From ``ema_start`` on, the EMA actor moves every this many updates."""
+    max_q_backup: bool = False
+    """TD target: max over ``backup_samples`` EMA-actor actions (the public code's antmaze
+    setting) instead of one."""
+    backup_samples: int = 10
+    """Actions per next state for the max-Q backup."""
+    grad_norm: float | None = None
+    """Clip of the global gradient norm of the critic and actor updates (<= 0: none). None: the
+    public code's value for the dataset's task (see GRAD_NORM), else 1.0."""
+    eval_selection: Literal["softmax", "argmax", "sample"] = "softmax"
+    """Deployment: pick among ``eval_candidates`` sampled actions by softmax (or argmax) over
+    min target-Q, or just take one sample ("sample")."""
+    eval_candidates: int = 50
+    """Sampled actions per state for Q-based selection."""
+    eval_temperature: float = 1.0
+    """Temperature of the softmax over Q."""
+    normalize_states: bool = False
+    """Standardise observations with the dataset's mean and std (the public code does not)."""
+
+
+# The public code's per-task gradient-norm clip ("gn"); the fallback is its class default.
+GRAD_NORM: dict[str, float] = {
+    "halfcheetah-medium": 9.0,
+    "hopper-medium": 9.0,
+    "walker2d-medium": 1.0,
+    "halfcheetah-medium-replay": 2.0,
+    "hopper-medium-replay": 4.0,
+    "walker2d-medium-replay": 4.0,
+    "halfcheetah-medium-expert": 7.0,
+    "hopper-medium-expert": 5.0,
+    "walker2d-medium-expert": 5.0,
+}
+DEFAULT_GRAD_NORM = 1.0
+
+
+def grad_norm_for(dataset: str) -> float:
+    """GRAD_NORM's entry for the task a dataset name spells (hopper-medium-v2.hdf5,
+    mujoco/hopper/medium-v0, ...), else DEFAULT_GRAD_NORM."""
+    name = dataset.lower().replace("_", "-").replace("/", "-")
+    for family in ("halfcheetah", "hopper", "walker2d"):
+        if family in name:
+            for level in ("medium-replay", "medium-expert", "medium"):
+                if re.search(rf"{family}.*{level}", name):
+                    return GRAD_NORM[f"{family}-{level}"]
+    return DEFAULT_GRAD_NORM
+
+
+# ---------------------------------------------------------------------------------------------
+# the diffusion model, as pure functions of the noise network
+
+
+class Schedule(NamedTuple):
+    """Per-step constants of q(x_t | x_0) and of the posterior q(x_{t-1} | x_t, x_0)."""
+
+    betas: jax.Array
+    alphas_cumprod: jax.Array
+    sqrt_alphas_cumprod: jax.Array
+    sqrt_one_minus_alphas_cumprod: jax.Array
+    sqrt_recip_alphas_cumprod: jax.Array
+    sqrt_recipm1_alphas_cumprod: jax.Array
+    posterior_log_variance: jax.Array
+    posterior_mean_coef1: jax.Array
+    posterior_mean_coef2: jax.Array
+
+
+def vp_beta_schedule(timesteps: int, beta_min: float = 0.1, beta_max: float = 10.0) -> np.ndarray:
+    """beta_t = 1 - exp(-b_min/T - (b_max - b_min)(2t - 1) / (2 T^2)), t = 1..T (discrete VP)."""
+    t = np.arange(1, timesteps + 1, dtype=np.float64)
+    T = float(timesteps)
+    alpha = np.exp(-beta_min / T - 0.5 * (beta_max - beta_min) * (2 * t - 1) / T**2)
+    return 1.0 - alpha
+
+
+def make_schedule(timesteps: int, beta_min: float = 0.1, beta_max: float = 10.0) -> Schedule:
+    betas = vp_beta_schedule(timesteps, beta_min, beta_max)
+    alphas = 1.0 - betas
+    ac = np.cumprod(alphas)
+    ac_prev = np.concatenate([[1.0], ac[:-1]])
+    post_var = betas * (1.0 - ac_prev) / (1.0 - ac)
+    arrays = (
+        betas,
+        ac,
+        np.sqrt(ac),
+        np.sqrt(1.0 - ac),
+        np.sqrt(1.0 / ac),
+        np.sqrt(1.0 / ac - 1.0),
+        # The posterior variance is 0 at t = 0; that step adds no noise anyway.
+        np.log(np.maximum(post_var, 1e-20)),
+        betas * np.sqrt(ac_prev) / (1.0 - ac),
+        (1.0 - ac_prev) * np.sqrt(alphas) / (1.0 - ac),
+    )
+    return Schedule(*(jnp.asarray(a, jnp.float32) for a in arrays))
+
+
+NoiseFn = Callable[[Params, jax.Array, jax.Array, jax.Array], jax.Array]  # (p, x_t, t, s) -> eps
+
+
+def q_sample(sched: Schedule, x0: jax.Array, t: jax.Array, noise: jax.Array) -> jax.Array:
+    """x_t = sqrt(abar_t) x_0 + sqrt(1 - abar_t) noise."""
+    return (
+        sched.sqrt_alphas_cumprod[t][:, None] * x0
+        + sched.sqrt_one_minus_alphas_cumprod[t][:, None] * noise
+    )
+
+
+def epsilon_loss(
+    eps_fn: NoiseFn, params: Params, sched: Schedule, obs: jax.Array, actions: jax.Array, key
+) -> jax.Array:
+    """The behaviour-cloning term: mean ||eps - eps_theta(x_t, t, s)||^2 at t ~ U{0..T-1}."""
+    k_t, k_noise = jax.random.split(key)
+    t = jax.random.randint(k_t, (actions.shape[0],), 0, sched.betas.shape[0])
+    noise = jax.random.normal(k_noise, actions.shape)
+    pred = eps_fn(params, q_sample(sched, actions, t, noise), t, obs)
+    return jnp.mean((pred - noise) ** 2)
+
+
+def reverse_sample(
+    eps_fn: NoiseFn,
+    params: Params,
+    sched: Schedule,
+    obs: jax.Array,
+    key: jax.Array,
+    act_dim: int,
+    max_action: float = MAX_ACTION,
+) -> jax.Array:
+    """a ~ pi(.|s) by the full reverse chain x_T ~ N(0, I) -> x_0; differentiable in params.
+
+    keys = split(key, T + 1): keys[0] draws x_T, keys[i + 1] the noise of the step from i.
+    """
+    n_steps = sched.betas.shape[0]
+    keys = jax.random.split(key, n_steps + 1)
+    batch = obs.shape[0]
+
+    # A scan, not a Python loop: the noise network is traced once, which keeps compile times
+    # of the (vmapped, differentiated) chain low.
+    def step(x, i):
+        eps = eps_fn(params, x, jnp.full((batch,), i, jnp.int32), obs)
+        x0 = sched.sqrt_recip_alphas_cumprod[i] * x - sched.sqrt_recipm1_alphas_cumprod[i] * eps
+        x0 = jnp.clip(x0, -max_action, max_action)
+        mean = sched.posterior_mean_coef1[i] * x0 + sched.posterior_mean_coef2[i] * x
+        # No noise on the last step (i = 0).
+        std = jnp.where(i > 0, jnp.exp(0.5 * sched.posterior_log_variance[i]), 0.0)
+        return mean + std * jax.random.normal(keys[i + 1], x.shape), None
+
+    x = jax.random.normal(keys[0], (batch, act_dim))
+    x, _ = jax.lax.scan(step, x, jnp.arange(n_steps - 1, -1, -1))
+    return jnp.clip(x, -max_action, max_action)
+
+
+# ---------------------------------------------------------------------------------------------
+# the algorithm
+
+
+class DQLState(NamedTuple):
+    critic: Params
+    critic_target: Params
+    critic_opt: optax.OptState
+    actor: Params
+    actor_ema: Params
+    actor_opt: optax.OptState
+
+
+def _optimizer(lr: float, grad_norm: float) -> optax.GradientTransformation:
+    if grad_norm > 0:
+        return optax.chain(optax.clip_by_global_norm(grad_norm), optax.adam(lr))
+    return optax.adam(lr)
+
+
+def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
+    grad_norm = DEFAULT_GRAD_NORM if cfg.grad_norm is None else cfg.grad_norm
+    actor_opt = _optimizer(cfg.actor_lr, grad_norm)
+    critic_opt = _optimizer(cfg.critic_lr, grad_norm)
+    noise_net = DiffusionNoiseNet(cfg.hidden, cfg.t_dim)
+    critic_net = MishCriticEnsemble(cfg.hidden, num=2)
+    sched = make_schedule(cfg.timesteps, cfg.beta_min, cfg.beta_max)
+
+    def eps_fn(params, x, t, obs):
+        return noise_net.apply(params, x, t, obs)
+
+    def sample(actor_params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
+        act_dim = actor_params["params"]["final"]["bias"].shape[-1]
+        return reverse_sample(eps_fn, actor_params, sched, obs, key, act_dim)
+
+    def init_actor(key: jax.Array, spec: Spec) -> Params:
+        return noise_net.init(
+            key,
+            jnp.zeros((1, spec.act_dim)),
+            jnp.zeros((1,), jnp.int32),
+            jnp.zeros((1, spec.obs_dim)),
+        )
+
+    def init(key: jax.Array, spec: Spec) -> DQLState:
+        k_actor, k_critic = jax.random.split(key)
+        actor = init_actor(k_actor, spec)
+        critic = critic_net.init(
+            k_critic, jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
+        )
+        return DQLState(
+            critic=critic,
+            critic_target=critic,
+            critic_opt=critic_opt.init(critic),
+            actor=actor,
+            actor_ema=actor,
+            actor_opt=actor_opt.init(actor),
+        )
+
+    def critic_loss(critic_params, state: DQLState, batch: Batch, key):
+        nxt = batch.next_observations
+        if cfg.max_q_backup:
+            n = cfg.backup_samples
+            nxt_rep = jnp.repeat(nxt, n, axis=0)
+            next_q = critic_net.apply(
+                state.critic_target, nxt_rep, sample(state.actor_ema, nxt_rep, key)
+            )
+            next_q = next_q.reshape(2, nxt.shape[0], n).max(axis=-1)
+        else:
+            next_q = critic_net.apply(state.critic_target, nxt, sample(state.actor_ema, nxt, key))
+        target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_q.min(axis=0)
+        q = critic_net.apply(critic_params, batch.observations, batch.actions)
+        # Sum over the two critics of each one's mean squared TD error, as the public code.
+        loss = jnp.mean((q - jax.lax.stop_gradient(target)) ** 2, axis=1).sum()
+        return loss, {"critic_loss": loss, "q_mean": q[0].mean()}
+
+    def policy_loss(actor_params, state: DQLState, batch: Batch, key, strength):
+        k_bc, k_pi, k_i = jax.random.split(key, 3)
+        bc = epsilon_loss(eps_fn, actor_params, sched, batch.observations, batch.actions, k_bc)
+        a_pi = sample(actor_params, batch.observations, k_pi)
+        q = critic_net.apply(state.critic, batch.observations, a_pi)  # (2, B)
+        i = jax.random.bernoulli(k_i).astype(jnp.int32)
+        q_loss = -q[i].mean() / jax.lax.stop_gradient(jnp.abs(q[1 - i]).mean())
+        loss = bc + strength * q_loss
+        return loss, {"actor_loss": loss, "bc_loss": bc, "q_loss": q_loss}
+
+    def policy_update_due(step: jax.Array) -> jax.Array:
+        return step >= 0  # every update; elementwise for a vector of steps
+
+    def update(state: DQLState, batch: Batch, key: jax.Array, step: jax.Array):
+        k_critic, k_actor = jax.random.split(key)
+        grads, info = jax.grad(critic_loss, has_aux=True)(state.critic, state, batch, k_critic)
+        updates, c_opt = critic_opt.update(grads, state.critic_opt, state.critic)
+        critic = optax.apply_updates(state.critic, updates)
+        state = state._replace(critic=critic, critic_opt=c_opt)
+
+        grads, pinfo = jax.grad(policy_loss, has_aux=True)(
+            state.actor, state, batch, k_actor, eta_target
+        )
+        updates, a_opt = actor_opt.update(grads, state.actor_opt, state.actor)
+        actor = optax.apply_updates(state.actor, updates)
+
+        # ``step`` is shared by all vmapped seeds, so this stays a real branch.
+        ema_due = (step >= cfg.ema_start) & (step % cfg.ema_every == 0)
+        actor_ema = jax.lax.cond(
+            ema_due,
+            lambda ema: jax.tree.map(
+                lambda e, a: cfg.ema_decay * e + (1.0 - cfg.ema_decay) * a, ema, actor
+            ),
+            lambda ema: ema,
+            state.actor_ema,
+        )
+        critic_target = jax.tree.map(
+            lambda t, o: (1.0 - cfg.tau) * t + cfg.tau * o, state.critic_target, critic
+        )
+        state = state._replace(
+            actor=actor, actor_opt=a_opt, actor_ema=actor_ema, critic_target=critic_target
+        )
+        return state, {**info, "actor_loss": pinfo["actor_loss"]}
+
+    def deploy_params(state: DQLState, actor: Params) -> Params:
+        return {"actor": actor, "critic": state.critic_target}
+
+    def act(params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
+        if cfg.eval_selection == "sample":
+            return sample(params["actor"], obs, key)
+        n, batch = cfg.eval_candidates, obs.shape[0]
+        k_sample, k_pick = jax.random.split(key)
+        obs_rep = jnp.repeat(obs, n, axis=0)
+        candidates = sample(params["actor"], obs_rep, k_sample)
+        q = critic_net.apply(params["critic"], obs_rep, candidates).min(axis=0).reshape(batch, n)
+        if cfg.eval_selection == "argmax":
+            idx = jnp.argmax(q, axis=-1)
+        else:
+            idx = jax.random.categorical(k_pick, q / cfg.eval_temperature, axis=-1)
+        return candidates.reshape(batch, n, -1)[jnp.arange(batch), idx]
+
+    return Algorithm(
+        name="dql",
+        strength_name="eta",
+        target_strength=eta_target,
+        default_eval_strength=2.5,
+        init=init,
+        update=update,
+        init_actor=init_actor,
+        actor_optimizer=actor_opt,
+        policy_loss=policy_loss,
+        policy_update_due=policy_update_due,
+        target_actor=lambda state: state.actor,
+        deploy_params=deploy_params,
+        act=act,
+        uses_state_normalization=cfg.normalize_states,
+        config=cfg,
+    )

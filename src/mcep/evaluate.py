@@ -1,0 +1,167 @@
+"""``mcep evaluate``: every policy of a run's latest checkpoint, on vectorised environments."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import tyro
+
+from mcep.errors import UserError
+
+
+@dataclass
+class EvaluateConfig:
+    """Evaluate the latest checkpoint of a training run and print a table."""
+
+    run: Annotated[str, tyro.conf.Positional]
+    """Run directory written by ``mcep train``."""
+    episodes: int = 10
+    """Episodes per policy and seed."""
+    policy: str | None = None
+    """Only this policy: "target", "evaluation", or "evaluation:STRENGTH" (e.g. evaluation:10)."""
+    env_seed: int = 20_000
+    """Episode j resets its environment with seed env_seed + j."""
+    json: bool = False
+    """Print one JSON object per evaluated policy and seed instead of a table."""
+
+
+def load_latest(run_dir: Path):
+    """(config, run facts, agent, states, obs_mean, obs_std, step) of the latest checkpoint."""
+    import jax
+
+    from mcep import checkpoint as ckpt
+    from mcep.algos.base import Spec
+    from mcep.registry import build_agent
+    from mcep.train import load_run_config
+
+    cfg = load_run_config(run_dir)
+    facts_path = run_dir / "run.json"
+    if not facts_path.is_file():
+        raise UserError(f"{run_dir}: no run.json; was it written by mcep train?")
+    facts = json.loads(facts_path.read_text())
+    found = ckpt.list_checkpoints(run_dir / "checkpoints")
+    if not found:
+        raise UserError(
+            f"{run_dir}/checkpoints: no checkpoint yet (one is written at every evaluation)"
+        )
+    step, path = found[-1]
+    agent = build_agent(cfg.algo, cfg)
+    spec = Spec(facts["obs_dim"], facts["act_dim"])
+    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in cfg.seed_list])
+    template = {
+        "agent": jax.vmap(agent.init, in_axes=(0, None))(keys, spec),
+        "obs_mean": np.zeros(spec.obs_dim, np.float32),
+        "obs_std": np.zeros(spec.obs_dim, np.float32),
+    }
+    try:
+        tree, _ = ckpt.load(path, template)
+    except (ValueError, OSError) as err:
+        raise UserError(f"{path}: cannot restore checkpoint ({err})") from None
+    return cfg, facts, agent, tree["agent"], tree["obs_mean"], tree["obs_std"], step
+
+
+def select_slots(slots, policy: str | None) -> list[int]:
+    if policy is None:
+        return list(range(len(slots)))
+    role, _, strength = policy.partition(":")
+    chosen = [
+        i
+        for i, s in enumerate(slots)
+        if s.role == role and (not strength or abs(s.strength - float(strength)) < 1e-9)
+    ]
+    if not chosen:
+        names = ", ".join(f"{s.role}:{s.strength:g}" for s in slots)
+        raise UserError(f"--policy {policy!r} matches no policy of this run; it has {names}")
+    return chosen
+
+
+def main(argv: list[str]) -> int:
+    import jax
+
+    from mcep.envs.scores import RefScores, normalized_score
+    from mcep.report import format_table, mean_stderr
+    from mcep.train import evaluate_states, make_policy_fn
+
+    args = tyro.cli(EvaluateConfig, args=argv, prog="mcep evaluate")
+    if args.episodes <= 0:
+        raise UserError(f"--episodes must be positive, got {args.episodes}")
+    run_dir = Path(args.run)
+    cfg, facts, agent, states, mean, std, step = load_latest(run_dir)
+    if args.policy is not None:
+        try:
+            chosen = select_slots(agent.slots, args.policy)
+        except ValueError:
+            raise UserError(f"--policy {args.policy!r}: strength must be a number") from None
+    else:
+        chosen = list(range(len(agent.slots)))
+    ref = facts.get("reference_scores")
+    ref = RefScores(ref["min"], ref["max"], ref["source"]) if ref else None
+    policy_fn = make_policy_fn(agent, mean, std)
+    returns = evaluate_states(
+        agent,
+        states,
+        policy_fn,
+        facts["env_id"],
+        args.episodes,
+        args.env_seed,
+        jax.random.PRNGKey(args.env_seed),
+    )
+    records = []
+    for i, seed in enumerate(cfg.seed_list):
+        for j in chosen:
+            slot, r = agent.slots[j], returns[i, j]
+            score = normalized_score(float(r.mean()), ref)
+            records.append(
+                {
+                    "step": step,
+                    "seed": seed,
+                    "policy": slot.role,
+                    "strength": slot.strength,
+                    "return_mean": float(r.mean()),
+                    "return_std": float(r.std()),
+                    "normalized_score": score,
+                    "episodes": args.episodes,
+                    "env_id": facts["env_id"],
+                    "reference_scores": ref.source if ref else None,
+                }
+            )
+    if args.json:
+        for rec in records:
+            print(json.dumps(rec))
+        return 0
+    name = agent.base.strength_name
+    rows = [
+        [
+            rec["seed"],
+            rec["policy"],
+            f"{rec['strength']:g}",
+            f"{rec['return_mean']:.1f} +- {rec['return_std']:.1f}",
+            "-" if rec["normalized_score"] is None else f"{rec['normalized_score']:.1f}",
+        ]
+        for rec in records
+    ]
+    print(
+        f"{run_dir} ({cfg.algo}), checkpoint at step {step}, {facts['env_id']}, "
+        f"{args.episodes} episodes per policy and seed"
+    )
+    print(format_table(["seed", "policy", name, "return (mean +- std)", "normalized"], rows))
+    if len(cfg.seed_list) > 1:
+        summary = []
+        for j in chosen:
+            slot = agent.slots[j]
+            vals = [
+                r["normalized_score"] if ref else r["return_mean"]
+                for r in records
+                if r["policy"] == slot.role and r["strength"] == slot.strength
+            ]
+            m, se = mean_stderr(vals)
+            summary.append([slot.role, f"{slot.strength:g}", f"{m:.1f} +- {se:.1f}"])
+        what = "normalized score" if ref else "return"
+        print(f"\nover {len(cfg.seed_list)} seeds ({what}, mean +- standard error):")
+        print(format_table(["policy", name, what], summary))
+    print(f"normalized with {ref.source}" if ref else "no reference scores: returns only")
+    return 0

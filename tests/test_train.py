@@ -1,0 +1,177 @@
+"""End-to-end: mcep train / evaluate on Hopper-v5, exact resume, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mcep.cli import main
+
+TINY = ["--td3bc.hidden", "32", "32", "--batch-size", "64", "--no-progress"]
+
+
+def run_cli(args, capsys):
+    code = main(args)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def rows(path):
+    return [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_train_then_evaluate_hopper(hopper_random, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = [
+        "train",
+        "--algo",
+        "td3bc-mcep",
+        "--dataset",
+        str(hopper_random),
+        "--env",
+        "Hopper-v5",
+        "--steps",
+        "400",
+        "--seeds",
+        "0",
+        "1",
+        "--eval-every",
+        "200",
+        "--log-every",
+        "100",
+        "--eval-episodes",
+        "2",
+        "--alpha-eval",
+        "5",
+        "10",
+        "--out",
+        str(out),
+        *TINY,
+    ]
+    code, _, err = run_cli(args, capsys)
+    assert code == 0, err
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["alpha_eval"] == [5.0, 10.0] and cfg["seeds"] == [0, 1]
+    records = rows(out)
+    train_rows = [r for r in records if "policy" not in r]
+    eval_rows = [r for r in records if "policy" in r]
+    assert [r["step"] for r in train_rows] == [100, 100, 200, 200, 300, 300, 400, 400]
+    assert {"critic_loss", "actor_loss", "q_mean"} <= set(train_rows[0])
+    # two evaluations x two seeds x (target + two evaluation policies)
+    assert len(eval_rows) == 12
+    assert {(r["policy"], r["strength"]) for r in eval_rows} == {
+        ("target", 2.5),
+        ("evaluation", 5.0),
+        ("evaluation", 10.0),
+    }
+    for r in eval_rows:
+        assert r["reference_scores"] == "D4RL v2 reference scores (hopper)"
+        expected = 100 * (r["return_mean"] + 20.272305) / (3234.3 + 20.272305)
+        assert r["normalized_score"] == pytest.approx(expected)
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [
+        "step_000000200.npz",
+        "step_000000400.npz",
+    ]
+
+    code, table, err = run_cli(["evaluate", str(out), "--episodes", "2"], capsys)
+    assert code == 0, err
+    assert "target" in table and "evaluation" in table and "D4RL v2" in table
+    # The evaluation at the same state and start seeds as training gives the same returns.
+    code, js, _ = run_cli(
+        [
+            "evaluate",
+            str(out),
+            "--episodes",
+            "2",
+            "--env-seed",
+            "10000",
+            "--json",
+            "--policy",
+            "evaluation:10",
+        ],
+        capsys,
+    )
+    got = [json.loads(line) for line in js.splitlines()]
+    assert [g["strength"] for g in got] == [10.0, 10.0]
+    last = {
+        (r["seed"]): r["return_mean"]
+        for r in eval_rows
+        if r["step"] == 400 and r["strength"] == 10.0
+    }
+    assert {g["seed"]: g["return_mean"] for g in got} == pytest.approx(last)
+
+
+def test_resume_is_exact(hopper_random, tmp_path, capsys):
+    common = [
+        "train",
+        "--algo",
+        "td3bc-mcep",
+        "--dataset",
+        str(hopper_random),
+        "--seeds",
+        "0",
+        "1",
+        "--eval-every",
+        "200",
+        "--log-every",
+        "100",
+        "--eval-episodes",
+        "1",
+        *TINY,
+    ]
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert run_cli([*common, "--steps", "600", "--out", str(full)], capsys)[0] == 0
+    # Stop early at a step that is not on the evaluation schedule, then extend.
+    assert run_cli([*common, "--steps", "350", "--out", str(part)], capsys)[0] == 0
+    assert (
+        run_cli(["train", "--resume", str(part), "--steps", "600", "--no-progress"], capsys)[0] == 0
+    )
+    assert (part / "metrics.jsonl").read_text() == (full / "metrics.jsonl").read_text()
+    # A run killed after writing rows but before its checkpoint: resume from the previous one.
+    (part / "checkpoints" / "step_000000600.npz").unlink()
+    with (part / "metrics.jsonl").open("a") as f:
+        f.write('{"step": 650, "seed": 0, "critic_loss": 1.0}\n')
+    assert run_cli(["train", "--resume", str(part), "--no-progress"], capsys)[0] == 0
+    assert (part / "metrics.jsonl").read_text() == (full / "metrics.jsonl").read_text()
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--dataset", "/nonexistent/file.hdf5"], "/nonexistent/file.hdf5"),
+        (["--algo", "nope"], "unknown algorithm 'nope'"),
+        (["--steps", "0"], "--steps must be positive"),
+        (["--env", "InvertedPendulum-v5"], "expects 4/1"),
+    ],
+)
+def test_bad_input_is_one_line_and_writes_nothing(hopper_random, tmp_path, capsys, extra, message):
+    out = tmp_path / "run"
+    args = ["train", "--dataset", str(hopper_random), "--steps", "10", "--out", str(out), *TINY]
+    code, _, err = run_cli([*args, *extra], capsys)
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("mcep: error:") and message in err
+    assert not out.exists()
+
+
+def test_refuses_to_overwrite_a_run(hopper_random, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = [
+        "train",
+        "--dataset",
+        str(hopper_random),
+        "--steps",
+        "50",
+        "--eval-every",
+        "50",
+        "--eval-episodes",
+        "1",
+        "--out",
+        str(out),
+        *TINY,
+    ]
+    assert run_cli(args, capsys)[0] == 0
+    before = (out / "metrics.jsonl").read_text()
+    code, _, err = run_cli(args, capsys)
+    assert code == 2 and "--resume" in err
+    assert (out / "metrics.jsonl").read_text() == before
