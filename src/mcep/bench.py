@@ -1,0 +1,114 @@
+"""``mcep bench``: update throughput of an algorithm at the paper's sizes, as one JSON line.
+
+Batch 256, (256, 256) networks, 17-d observations, 6-d actions, 1M synthetic transitions held
+on the device, updates in compiled chunks exactly as ``mcep train`` runs them.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import tyro
+
+from mcep.errors import UserError
+
+
+@dataclass
+class BenchConfig:
+    """Measure updates per second of one algorithm (compile time reported separately)."""
+
+    algo: str = "td3bc"
+    """Algorithm name, as for mcep train (td3bc, td3bc-mcep, ...)."""
+    steps: int = 5000
+    """Updates to time (after one warm-up chunk)."""
+    chunk: int = 1000
+    """Updates per compiled chunk."""
+    seeds: int = 1
+    """Seeds trained vectorised; updates_per_s counts updates of all seeds."""
+    num_eval: int = 1
+    """Evaluation policies for an X-mcep algorithm."""
+    transitions: int = 1_000_000
+    """Synthetic dataset size held in memory."""
+    obs_dim: int = 17
+    act_dim: int = 6
+    batch_size: int = 256
+    json: bool = False
+    """Print only the JSON line."""
+
+
+def synthetic_data(n: int, obs_dim: int, act_dim: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    return (
+        rng.standard_normal((n, obs_dim), dtype=np.float32),
+        rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+        rng.standard_normal(n, dtype=np.float32),
+        rng.standard_normal((n, obs_dim), dtype=np.float32),
+        (rng.uniform(size=n) < 0.01).astype(np.float32),
+    )
+
+
+def measure(agent, cfg: BenchConfig) -> dict:
+    """Compile once, run one warm-up chunk, then time ``cfg.steps`` updates."""
+    import jax
+
+    from mcep.algos.base import Spec
+    from mcep.train import make_chunk_fn
+
+    spec = Spec(cfg.obs_dim, cfg.act_dim)
+    data = tuple(
+        jax.device_put(a) for a in synthetic_data(cfg.transitions, spec.obs_dim, spec.act_dim)
+    )
+    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in range(cfg.seeds)])
+    states = jax.vmap(agent.init, in_axes=(0, None))(keys, spec)
+    fn = make_chunk_fn(agent, cfg.batch_size, cfg.chunk)
+    t0 = time.perf_counter()
+    compiled = fn.lower(states, keys, np.int32(0), np.int32(cfg.chunk), data).compile()
+    compile_s = time.perf_counter() - t0
+    states, m = compiled(states, keys, np.int32(0), np.int32(cfg.chunk), data)
+    jax.block_until_ready(m)
+    n_chunks = max(1, -(-cfg.steps // cfg.chunk))
+    t0 = time.perf_counter()
+    for c in range(n_chunks):
+        start = (c + 1) * cfg.chunk
+        states, m = compiled(states, keys, np.int32(start), np.int32(start + cfg.chunk), data)
+    jax.block_until_ready((states, m))
+    elapsed = time.perf_counter() - t0
+    return {
+        "algo": agent.name,
+        "updates_per_s": n_chunks * cfg.chunk * cfg.seeds / elapsed,
+        "compile_s": compile_s,
+        "seeds": cfg.seeds,
+        "num_eval_policies": agent.num_eval,
+        "batch_size": cfg.batch_size,
+        "steps_timed": n_chunks * cfg.chunk,
+        "device": jax.devices()[0].platform,
+    }
+
+
+def build(cfg: BenchConfig):
+    from mcep.mcep import with_mcep
+    from mcep.registry import build_agent
+    from mcep.train import TrainConfig
+
+    agent = build_agent(cfg.algo, TrainConfig(algo=cfg.algo))
+    if agent.num_eval and cfg.num_eval != agent.num_eval:
+        # Several evaluation policies: the default strength, then doublings of it.
+        first = agent.eval_strengths[0]
+        strengths = [first * 2**i for i in range(cfg.num_eval)]
+        agent = with_mcep(agent.base, strengths, name=agent.name)
+    return agent
+
+
+def main(argv: list[str]) -> int:
+    cfg = tyro.cli(BenchConfig, args=argv, prog="mcep bench")
+    for name in ("steps", "chunk", "seeds", "transitions", "batch_size"):
+        if getattr(cfg, name) <= 0:
+            raise UserError(
+                f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}"
+            )
+    result = measure(build(cfg), cfg)
+    print(json.dumps(result))
+    return 0
