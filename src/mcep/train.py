@@ -20,6 +20,7 @@ import numpy as np
 from mcep.algos.awac import AWACConfig
 from mcep.algos.dql import DQLConfig
 from mcep.algos.td3bc import TD3BCConfig
+from mcep.checkpoint import atomic_write_bytes
 from mcep.errors import UserError
 
 REWARD_SCALED_FAMILIES = ("hopper", "halfcheetah", "walker2d")
@@ -396,20 +397,14 @@ class MetricsLog:
         self.path = path
 
     def truncate_after(self, step: int) -> None:
-        if not self.path.exists():
-            return
-        keep = [
-            ln for ln in self.path.read_text().splitlines() if ln and json.loads(ln)["step"] <= step
-        ]
-        self.path.write_text("".join(ln + "\n" for ln in keep))
+        self.drop_rows(lambda r: r["step"] > step)
 
     def drop_rows(self, predicate) -> None:
         if not self.path.exists():
             return
-        keep = [
-            ln for ln in self.path.read_text().splitlines() if ln and not predicate(json.loads(ln))
-        ]
-        self.path.write_text("".join(ln + "\n" for ln in keep))
+        lines = self.path.read_text().splitlines()
+        keep = "".join(ln + "\n" for ln in lines if ln and not predicate(json.loads(ln)))
+        atomic_write_bytes(self.path, lambda f: f.write(keep.encode()))
 
     def write(self, rows: list[dict]) -> None:
         with self.path.open("a") as f:
@@ -440,7 +435,6 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
             window = TrainWindow.from_json(meta.get("window", {}))
             prev_steps = int(meta.get("steps", start))
             log.truncate_after(start)
-            unit = math.gcd(cfg.log_every, cfg.eval_every)
             if start == prev_steps and start < cfg.steps:
                 # Extending a finished run: drop the final-step rows an uninterrupted longer
                 # run would not have written.
@@ -449,7 +443,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
                         r["step"] == start
                         and (
                             ("policy" in r and start % cfg.eval_every != 0)
-                            or ("policy" not in r and start % unit != 0)
+                            or ("policy" not in r and start % cfg.log_every != 0)
                         )
                     )
                 )
