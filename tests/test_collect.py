@@ -163,3 +163,21 @@ def test_minari_export_loads_with_minari(tmp_path, monkeypatch):
     np.testing.assert_array_equal(ep.actions, first["actions"])
     ours = load_dataset("mcep/hopper-random-v5")
     assert ours.ref_min_score == pytest.approx(made.attrs["ref_min_score"])
+
+
+@pytest.mark.parametrize("slug", ["hopper-v5", "halfcheetah-v5", "walker2d-v5", "humanoid-v5"])
+def test_committed_policies_reproduce_their_recorded_returns(slug):
+    from mcep.collect.policies import ASSETS, EVAL_SEED_BASE, episode_returns, numpy_policy
+
+    found = [r for r in ("medium", "expert") if (ASSETS / slug / f"{r}.npz").exists()]
+    if not found:
+        pytest.skip(f"no committed policies for {slug} yet")
+    for role in found:
+        arrays, info = load_policy(ASSETS / slug / role)
+        assert info["env_id"].lower() == slug and info["role"] == role
+        for key in ("training_step", "policy_return", "run_config", "weights_sha256"):
+            assert key in info, (role, key)
+        rets, _ = episode_returns(info["env_id"], numpy_policy(arrays, info).act, 1, EVAL_SEED_BASE)
+        assert rets[0] == info["eval_returns"][0], role  # the snapshot's first eval episode
+    if "expert" in found:
+        assert info["ref_max_score"] > info["ref_min_score"]

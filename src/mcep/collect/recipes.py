@@ -390,6 +390,7 @@ def make_dataset(
             training_step=np.array([metas[r]["training_step"] for r in ("medium", "expert")]),
             policy_return=np.array([metas[r]["policy_return"] for r in ("medium", "expert")]),
             policies="medium,expert",
+            policy=" then ".join(metas[r]["policy"] for r in ("medium", "expert")),
             medium_rows=int(parts[0]["observations"].shape[0]),
             policy_weights={r: metas[r]["policy_weights"] for r in ("medium", "expert")},
             policy_sha256=",".join(metas[r]["policy_sha256"] for r in ("medium", "expert")),
