@@ -57,6 +57,8 @@ def measure(agent, cfg: BenchConfig) -> dict:
     from mcep.algos.base import Spec
     from mcep.train import make_chunk_fn
 
+    # compile_s must be a real compile, not a hit in the on-disk cache.
+    jax.config.update("jax_enable_compilation_cache", False)
     spec = Spec(cfg.obs_dim, cfg.act_dim)
     data = tuple(
         jax.device_put(a) for a in synthetic_data(cfg.transitions, spec.obs_dim, spec.act_dim)
