@@ -86,7 +86,10 @@ def require_policy(env_id: str, role: str, policies: Path | None = None):
     for path in (stem.with_suffix(".npz"), stem.with_suffix(".json")):
         if not path.exists():
             raise UserError(f"policy file {path} is missing; {collect_hint(env_id)}")
-    return load_policy(stem)
+    arrays, info = load_policy(stem)
+    if info.get("provisional"):
+        print(f"warning: {stem}.npz is provisional: {info.get('selection')}", file=sys.stderr)
+    return arrays, info
 
 
 # ---------------------------------------------------------------- reference scores

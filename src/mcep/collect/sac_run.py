@@ -87,6 +87,9 @@ class CollectConfig:
     expert_return: float | None = None
     """Return that defines medium (medium_fraction of it) before the run has finished;
     default: the final snapshot's evaluation return."""
+    expert_step: int | None = None
+    """Export the snapshot at this step as a *provisional* expert before the run has finished
+    (marked provisional in its .json; re-export once the run reaches --steps)."""
     medium_fraction: float = 1 / 3
     """Medium = first snapshot whose deterministic return reaches this fraction of expert's."""
     ref_episodes: int = 100
@@ -97,7 +100,7 @@ class CollectConfig:
         d = dataclasses.asdict(self)
         for k in ("out", "steps", "progress", "export", "export_only", "expert_return"):
             d.pop(k)
-        for k in ("medium_fraction", "ref_episodes"):
+        for k in ("expert_step", "medium_fraction", "ref_episodes"):
             d.pop(k)
         d["sac"]["hidden"] = list(d["sac"]["hidden"])
         return d
@@ -481,6 +484,12 @@ def export_policies(cfg: CollectConfig) -> list[Path]:
     if not snaps:
         raise UserError(f"{cfg.out}: no policy snapshots yet (policies/step_*.json)")
     final = snaps[-1] if snaps[-1]["training_step"] >= cfg.steps else None
+    provisional = False
+    if final is None and cfg.expert_step is not None:
+        final = next((s for s in snaps if s["training_step"] == cfg.expert_step), None)
+        if final is None:
+            raise UserError(f"{cfg.out}: no snapshot at step {cfg.expert_step} (--expert-step)")
+        provisional = True
     target = cfg.expert_return
     if target is None:
         if final is None:
@@ -498,7 +507,10 @@ def export_policies(cfg: CollectConfig) -> list[Path]:
         "medium": f"first snapshot with deterministic eval return >= {cfg.medium_fraction:.4f}"
         f" x {target:.1f} = {threshold:.1f}"
         + (" (expert_return given)" if cfg.expert_return is not None else " (final policy)"),
-        "expert": f"final SAC policy at step {cfg.steps}",
+        "expert": f"final SAC policy at step {cfg.steps}"
+        if not provisional
+        else f"PROVISIONAL: snapshot at step {cfg.expert_step} of a run planned for "
+        f"{cfg.steps} steps (--expert-step); to be replaced by the final policy",
     }
     for role, snap in picks:
         if snap is None:
@@ -515,6 +527,8 @@ def export_policies(cfg: CollectConfig) -> list[Path]:
             policy_return_episodes=cfg.ref_episodes,
             policy_return_mode="deterministic, episode i reset with ref_seed + i",
         )
+        # medium is provisional too while its threshold does not come from the final expert
+        info["provisional"] = provisional or (role == "medium" and cfg.expert_return is not None)
         if role == "expert":
             info.update(
                 ref_max_score=rets,
