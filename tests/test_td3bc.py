@@ -148,8 +148,14 @@ def test_mcep_plugin_leaves_base_bitwise_unchanged():
 
 def test_seeds_are_independent_of_each_other():
     base = make_td3bc(TD3BCConfig(hidden=(32, 32)))
-    both, _ = run_chunks(with_mcep(base, (10.0,)), seeds=(0, 1))
-    alone, _ = run_chunks(with_mcep(base, (10.0,)), seeds=(1,))
-    a = jax.tree.leaves(both.base.critic)[0][1]
-    b = jax.tree.leaves(alone.base.critic)[0][0]
-    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    agent = with_mcep(base, (10.0,))
+    # Same shapes as each other, so one compiled program; seed 1 must not notice seed 0 vs 5.
+    first, _ = run_chunks(agent, n_chunks=1, seeds=(0, 1))
+    second, _ = run_chunks(agent, n_chunks=1, seeds=(5, 1))
+    for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(second), strict=True):
+        np.testing.assert_array_equal(a[1], b[1])
+    critic_first, critic_second = (
+        jax.tree.leaves(first.base.critic),
+        jax.tree.leaves(second.base.critic),
+    )
+    assert not np.array_equal(critic_first[-1][0], critic_second[-1][0])

@@ -156,22 +156,33 @@ def test_bad_input_is_one_line_and_writes_nothing(hopper_random, tmp_path, capsy
 
 def test_refuses_to_overwrite_a_run(hopper_random, tmp_path, capsys):
     out = tmp_path / "run"
-    args = [
-        "train",
-        "--dataset",
-        str(hopper_random),
-        "--steps",
-        "50",
-        "--eval-every",
-        "50",
-        "--eval-episodes",
-        "1",
-        "--out",
-        str(out),
-        *TINY,
-    ]
-    assert run_cli(args, capsys)[0] == 0
-    before = (out / "metrics.jsonl").read_text()
+    out.mkdir()
+    (out / "metrics.jsonl").write_text('{"step": 1, "seed": 0}\n')
+    args = ["train", "--dataset", str(hopper_random), "--steps", "50", "--out", str(out), *TINY]
     code, _, err = run_cli(args, capsys)
     assert code == 2 and "--resume" in err
-    assert (out / "metrics.jsonl").read_text() == before
+    assert (out / "metrics.jsonl").read_text() == '{"step": 1, "seed": 0}\n'
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.jsonl"]
+
+
+def test_bench_prints_one_json_line(capsys):
+    code, out, _ = run_cli(
+        [
+            "bench",
+            "--algo",
+            "td3bc-mcep",
+            "--steps",
+            "20",
+            "--chunk",
+            "10",
+            "--transitions",
+            "1000",
+            "--json",
+        ],
+        capsys,
+    )
+    assert code == 0
+    (line,) = out.splitlines()
+    result = json.loads(line)
+    assert result["algo"] == "td3bc-mcep" and result["num_eval_policies"] == 1
+    assert result["updates_per_s"] > 0 and result["compile_s"] > 0

@@ -64,7 +64,7 @@ def measure(agent, cfg: BenchConfig) -> dict:
         jax.device_put(a) for a in synthetic_data(cfg.transitions, spec.obs_dim, spec.act_dim)
     )
     keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in range(cfg.seeds)])
-    states = jax.vmap(agent.init, in_axes=(0, None))(keys, spec)
+    states = jax.jit(jax.vmap(agent.init, in_axes=(0, None)), static_argnums=1)(keys, spec)
     fn = make_chunk_fn(agent, cfg.batch_size, cfg.chunk)
     t0 = time.perf_counter()
     compiled = fn.lower(states, keys, np.int32(0), np.int32(cfg.chunk), data).compile()

@@ -53,10 +53,12 @@ def load(path: Path, template: Any) -> tuple[Any, dict]:
             if name not in z.files:
                 raise ValueError(f"{path}: checkpoint lacks {name}")
             arr = z[name]
-            if arr.shape != np.shape(ref) or arr.dtype != np.asarray(ref).dtype:
+            # ``template`` may hold arrays or jax.ShapeDtypeStructs (from jax.eval_shape).
+            shape = tuple(getattr(ref, "shape", np.shape(ref)))
+            dtype = np.dtype(getattr(ref, "dtype", None) or np.asarray(ref).dtype)
+            if arr.shape != shape or arr.dtype != dtype:
                 raise ValueError(
-                    f"{path}: {name} has shape {arr.shape} {arr.dtype}, expected "
-                    f"{np.shape(ref)} {np.asarray(ref).dtype}"
+                    f"{path}: {name} has shape {arr.shape} {arr.dtype}, expected {shape} {dtype}"
                 )
             leaves.append(arr)
     return jax.tree.unflatten(treedef, leaves), meta

@@ -53,7 +53,7 @@ def load_latest(run_dir: Path):
     spec = Spec(facts["obs_dim"], facts["act_dim"])
     keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in cfg.seed_list])
     template = {
-        "agent": jax.vmap(agent.init, in_axes=(0, None))(keys, spec),
+        "agent": jax.eval_shape(lambda k: jax.vmap(agent.init, in_axes=(0, None))(k, spec), keys),
         "obs_mean": np.zeros(spec.obs_dim, np.float32),
         "obs_std": np.zeros(spec.obs_dim, np.float32),
     }

@@ -303,7 +303,8 @@ class Run:
     def initial_states(self):
         import jax
 
-        return jax.vmap(self.agent.init, in_axes=(0, None))(self.init_keys, self.spec)
+        init = jax.jit(jax.vmap(self.agent.init, in_axes=(0, None)), static_argnums=1)
+        return init(self.init_keys, self.spec)
 
     def facts(self) -> dict:
         """What evaluating this run later needs without re-reading the dataset."""
@@ -423,6 +424,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
     run = Run(cfg)
     out, agent = run.out, run.agent
     log = MetricsLog(out / "metrics.jsonl")
+    if not resume and ((out / "metrics.jsonl").exists() or ckpt.list_checkpoints(run.ckpt_dir)):
+        raise UserError(f"{out}: already holds a run; use --resume {out} or another --out")
     states = run.initial_states()
     window = TrainWindow()
     start = 0
@@ -449,9 +452,6 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
                 )
         else:
             log.truncate_after(-1)
-    else:
-        if (out / "metrics.jsonl").exists() or ckpt.list_checkpoints(run.ckpt_dir):
-            raise UserError(f"{out}: already holds a run; use --resume {out} or another --out")
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(
         json.dumps(config_to_json(cfg), indent=2, sort_keys=True) + "\n"
