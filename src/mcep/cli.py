@@ -69,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mcep: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `mcep data info X | head`
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

@@ -47,10 +47,11 @@ _BULKY_KEYS = ("observation_space", "action_space", "env_spec", "eval_env_spec")
 
 def datasets_root(root: str | os.PathLike | None = None) -> Path:
     """``root``, else ``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets``."""
+    # Absolute: minari's storage joins relative paths onto themselves.
     if root is not None:
-        return Path(root)
+        return Path(root).absolute()
     env = os.environ.get("MINARI_DATASETS_PATH")
-    return Path(env) if env else Path.home() / ".minari" / "datasets"
+    return (Path(env) if env else Path.home() / ".minari" / "datasets").absolute()
 
 
 def resolve_minari(id_or_dir: str | os.PathLike, root: str | os.PathLike | None = None) -> Path:
