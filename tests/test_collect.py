@@ -119,6 +119,13 @@ def test_medium_expert_is_medium_cut_then_expert(tmp_path):
     assert list(ds.metadata["training_step"]) == [1000, 2000]
 
 
+def make_dataset_dtype(key: str) -> np.dtype:
+    """The dtypes every made dataset uses, whatever the recipe."""
+    if key in ("terminals", "timeouts"):
+        return np.dtype(bool)
+    return np.dtype(np.float64 if key.startswith("infos/q") else np.float32)
+
+
 @pytest.mark.slow
 def test_medium_replay_remade_by_rerunning_sac(tmp_path):
     cfg = CollectConfig(
@@ -143,9 +150,11 @@ def test_medium_replay_remade_by_rerunning_sac(tmp_path):
         "hopper-medium-replay-v5", policies=tmp_path / "pol", run=tmp_path / "fresh"
     )
     rows = read_rows(cfg.out, 200)
+    rows["terminals"] = rows["terminals"].astype(bool)
     assert len(from_run) == len(remade) == 200
     for k in rows:
         assert from_run.arrays[k].tobytes() == rows[k].tobytes() == remade.arrays[k].tobytes()
+        assert from_run.arrays[k].dtype == make_dataset_dtype(k), k
 
 
 @pytest.mark.slow

@@ -339,7 +339,9 @@ def _replay_rows(env_id: str, info: dict[str, Any], run: Path | None, progress: 
                 "kind?); the replay rows may differ from the original run's",
                 file=sys.stderr,
             )
-    return read_rows(run, step)
+    rows = read_rows(run, step)
+    rows["terminals"] = rows["terminals"].astype(bool)  # float32 in the replay buffer
+    return rows
 
 
 def make_dataset(
