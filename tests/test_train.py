@@ -143,6 +143,8 @@ def test_resume_is_exact(hopper_random, tmp_path, capsys):
         (["--algo", "nope"], "unknown algorithm 'nope'"),
         (["--steps", "0"], "--steps must be positive"),
         (["--env", "InvertedPendulum-v5"], "expects 4/1"),
+        (["--seeds", "1", "1"], "seeds must differ"),
+        (["--env", "Hopper-v9"], "Hopper-v9"),
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(hopper_random, tmp_path, capsys, extra, message):

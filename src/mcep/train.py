@@ -271,6 +271,8 @@ class Run:
                 raise UserError(
                     f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}"
                 )
+        if len(set(cfg.seed_list)) != len(cfg.seed_list):
+            raise UserError(f"--seeds {' '.join(map(str, cfg.seed_list))}: seeds must differ")
         self.agent = build_agent(cfg.algo, cfg)
         self.dataset = load_dataset(cfg.dataset)
         self.env_id = cfg.env or self.dataset.env_id
