@@ -137,6 +137,15 @@ def ref_max_score(env_id: str, episodes: int = 100, policies: Path | None = None
     return deterministic_reference(env_id, numpy_policy(arrays, info), episodes)
 
 
+def expert_is_provisional(env_id: str, policies: Path | None = None) -> bool:
+    js = policy_stem(env_id, "expert", policies).with_suffix(".json")
+    if not js.exists():
+        return False
+    import json
+
+    return bool(json.loads(js.read_text()).get("provisional"))
+
+
 # ---------------------------------------------------------------- rollouts
 
 
@@ -413,6 +422,11 @@ def make_dataset(
             f"measured on {env_id}: min = uniform-random mean return, max = expert SAC policy "
             f"deterministic mean return, {ref_episodes} episodes each"
             + ("" if hi is not None else " (no expert policy yet: ref_max_score missing)")
+            + (
+                " (PROVISIONAL expert: the SAC run had not finished)"
+                if expert_is_provisional(env_id, policies)
+                else ""
+            )
         ),
         "mcep_recipe": "D4RL locomotion recipe (mcep.collect.recipes)",
         "arrays_sha256": arrays_sha256(rows),
