@@ -77,6 +77,9 @@ class DQLConfig:
     """Temperature of the softmax over Q."""
     normalize_states: bool = False
     """Standardise observations with the dataset's mean and std (the public code does not)."""
+    eval_init_from_target: bool = False
+    """DQL-MCEP: evaluation policies start from the target policy's initial weights (as the
+    MCEP authors' AWAC code does) instead of their own random init. No DQL-MCEP code exists."""
 
 
 # The public code's per-task gradient-norm clip ("gn"); the fallback is its class default.
@@ -165,12 +168,15 @@ def q_sample(sched: Schedule, x0: jax.Array, t: jax.Array, noise: jax.Array) -> 
 
 
 def epsilon_loss(
-    eps_fn: NoiseFn, params: Params, sched: Schedule, obs: jax.Array, actions: jax.Array, key
+    eps_fn: NoiseFn,
+    params: Params,
+    sched: Schedule,
+    obs: jax.Array,
+    actions: jax.Array,
+    t: jax.Array,
+    noise: jax.Array,
 ) -> jax.Array:
-    """The behaviour-cloning term: mean ||eps - eps_theta(x_t, t, s)||^2 at t ~ U{0..T-1}."""
-    k_t, k_noise = jax.random.split(key)
-    t = jax.random.randint(k_t, (actions.shape[0],), 0, sched.betas.shape[0])
-    noise = jax.random.normal(k_noise, actions.shape)
+    """The behaviour-cloning term: mean ||noise - eps_theta(x_t, t, s)||^2, x_t = q_sample."""
     pred = eps_fn(params, q_sample(sched, actions, t, noise), t, obs)
     return jnp.mean((pred - noise) ** 2)
 
@@ -180,16 +186,15 @@ def reverse_sample(
     params: Params,
     sched: Schedule,
     obs: jax.Array,
-    key: jax.Array,
-    act_dim: int,
+    noise: jax.Array,
     max_action: float = MAX_ACTION,
 ) -> jax.Array:
-    """a ~ pi(.|s) by the full reverse chain x_T ~ N(0, I) -> x_0; differentiable in params.
+    """a ~ pi(.|s) by the full reverse chain x_T -> x_0; differentiable in params.
 
-    keys = split(key, T + 1): keys[0] draws x_T, keys[i + 1] the noise of the step from i.
+    ``noise`` (T + 1, B, act_dim) holds standard normals: noise[0] is x_T, noise[i + 1] the
+    noise added on the step from i (none on the last step, i = 0).
     """
     n_steps = sched.betas.shape[0]
-    keys = jax.random.split(key, n_steps + 1)
     batch = obs.shape[0]
 
     # A scan, not a Python loop: the noise network is traced once, which keeps compile times
@@ -199,17 +204,43 @@ def reverse_sample(
         x0 = sched.sqrt_recip_alphas_cumprod[i] * x - sched.sqrt_recipm1_alphas_cumprod[i] * eps
         x0 = jnp.clip(x0, -max_action, max_action)
         mean = sched.posterior_mean_coef1[i] * x0 + sched.posterior_mean_coef2[i] * x
-        # No noise on the last step (i = 0).
         std = jnp.where(i > 0, jnp.exp(0.5 * sched.posterior_log_variance[i]), 0.0)
-        return mean + std * jax.random.normal(keys[i + 1], x.shape), None
+        return mean + std * noise[i + 1], None
 
-    x = jax.random.normal(keys[0], (batch, act_dim))
-    x, _ = jax.lax.scan(step, x, jnp.arange(n_steps - 1, -1, -1))
+    x, _ = jax.lax.scan(step, noise[0], jnp.arange(n_steps - 1, -1, -1))
     return jnp.clip(x, -max_action, max_action)
 
 
 # ---------------------------------------------------------------------------------------------
 # the algorithm
+
+
+def next_state_value(
+    q_fn: Callable[[jax.Array, jax.Array], jax.Array],
+    sample_fn: Callable[[jax.Array, jax.Array], jax.Array],
+    next_obs: jax.Array,
+    key: jax.Array,
+    samples: int = 1,
+) -> jax.Array:
+    """min_i Q'_i(s', a'), a' = sample_fn(s'); with ``samples`` > 1 the max-Q backup
+    min_i max_k Q'_i(s', a'_k) over that many actions per state. q_fn gives (2, B)."""
+    if samples == 1:
+        return q_fn(next_obs, sample_fn(next_obs, key)).min(axis=0)
+    rep = jnp.repeat(next_obs, samples, axis=0)  # s'_0 k times, then s'_1, ...
+    q = q_fn(rep, sample_fn(rep, key)).reshape(-1, next_obs.shape[0], samples)
+    return q.max(axis=-1).min(axis=0)
+
+
+def policy_loss_randomness(
+    key: jax.Array, timesteps: int, n: int, act_dim: int
+) -> tuple[jax.Array, jax.Array]:
+    """All of the policy loss's randomness from one draw, since every PRNG call costs a few
+    hundred XLA ops and they dominated compile time: z (T + 2, n, act_dim) standard normals
+    (z[0] the BC noise, z[1:] the reverse chain's) and u (n + 1,) uniforms (u[:-1] pick the
+    BC timesteps, u[-1] the critic), u = Phi(standard normal)."""
+    flat = jax.random.normal(key, ((timesteps + 2) * n * act_dim + n + 1,))
+    z = flat[: -(n + 1)].reshape(timesteps + 2, n, act_dim)
+    return z, jax.scipy.special.ndtr(flat[-(n + 1) :])
 
 
 class DQLState(NamedTuple):
@@ -222,9 +253,11 @@ class DQLState(NamedTuple):
 
 
 def _optimizer(lr: float, grad_norm: float) -> optax.GradientTransformation:
+    opt = optax.adam(lr)
     if grad_norm > 0:
-        return optax.chain(optax.clip_by_global_norm(grad_norm), optax.adam(lr))
-    return optax.adam(lr)
+        opt = optax.chain(optax.clip_by_global_norm(grad_norm), opt)
+    # One flat vector instead of leaf by leaf: the same update, a much smaller program.
+    return optax.flatten(opt)
 
 
 def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
@@ -240,7 +273,9 @@ def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
 
     def sample(actor_params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
         act_dim = actor_params["params"]["final"]["bias"].shape[-1]
-        return reverse_sample(eps_fn, actor_params, sched, obs, key, act_dim)
+        # All of the chain's Gaussian noise in one draw: every PRNG call costs compile time.
+        noise = jax.random.normal(key, (cfg.timesteps + 1, obs.shape[0], act_dim))
+        return reverse_sample(eps_fn, actor_params, sched, obs, noise)
 
     def init_actor(key: jax.Array, spec: Spec) -> Params:
         return noise_net.init(
@@ -266,28 +301,28 @@ def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
         )
 
     def critic_loss(critic_params, state: DQLState, batch: Batch, key):
-        nxt = batch.next_observations
-        if cfg.max_q_backup:
-            n = cfg.backup_samples
-            nxt_rep = jnp.repeat(nxt, n, axis=0)
-            next_q = critic_net.apply(
-                state.critic_target, nxt_rep, sample(state.actor_ema, nxt_rep, key)
-            )
-            next_q = next_q.reshape(2, nxt.shape[0], n).max(axis=-1)
-        else:
-            next_q = critic_net.apply(state.critic_target, nxt, sample(state.actor_ema, nxt, key))
-        target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_q.min(axis=0)
+        next_v = next_state_value(
+            lambda o, a: critic_net.apply(state.critic_target, o, a),
+            lambda o, k: sample(state.actor_ema, o, k),  # only the target policy's EMA
+            batch.next_observations,
+            key,
+            cfg.backup_samples if cfg.max_q_backup else 1,
+        )
+        target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_v
         q = critic_net.apply(critic_params, batch.observations, batch.actions)
         # Sum over the two critics of each one's mean squared TD error, as the public code.
         loss = jnp.mean((q - jax.lax.stop_gradient(target)) ** 2, axis=1).sum()
         return loss, {"critic_loss": loss, "q_mean": q[0].mean()}
 
     def policy_loss(actor_params, state: DQLState, batch: Batch, key, strength):
-        k_bc, k_pi, k_i = jax.random.split(key, 3)
-        bc = epsilon_loss(eps_fn, actor_params, sched, batch.observations, batch.actions, k_bc)
-        a_pi = sample(actor_params, batch.observations, k_pi)
-        q = critic_net.apply(state.critic, batch.observations, a_pi)  # (2, B)
-        i = jax.random.bernoulli(k_i).astype(jnp.int32)
+        z, u = policy_loss_randomness(key, cfg.timesteps, *batch.actions.shape)
+        t = jnp.minimum(jnp.floor(u[:-1] * cfg.timesteps), cfg.timesteps - 1).astype(jnp.int32)
+        obs = batch.observations
+        bc = epsilon_loss(eps_fn, actor_params, sched, obs, batch.actions, t, z[0])  # eq. 9's C
+        q = critic_net.apply(
+            state.critic, obs, reverse_sample(eps_fn, actor_params, sched, obs, z[1:])
+        )
+        i = (u[-1] < 0.5).astype(jnp.int32)  # which critic's Q is maximised
         q_loss = -q[i].mean() / jax.lax.stop_gradient(jnp.abs(q[1 - i]).mean())
         loss = bc + strength * q_loss
         return loss, {"actor_loss": loss, "bc_loss": bc, "q_loss": q_loss}
@@ -357,6 +392,7 @@ def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
         target_actor=lambda state: state.actor,
         deploy_params=deploy_params,
         act=act,
+        eval_init_from_target=cfg.eval_init_from_target,
         uses_state_normalization=cfg.normalize_states,
         config=cfg,
     )
