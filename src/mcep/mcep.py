@@ -114,6 +114,8 @@ def with_mcep(
     name: str | None = None,
 ) -> Agent:
     """Wrap ``base`` with evaluation policies at ``eval_strengths`` (none: the plain base)."""
-    opt = base.actor_optimizer if eval_actor_lr is None else optax.adam(eval_actor_lr)
+    opt = (
+        base.actor_optimizer if eval_actor_lr is None else base.make_actor_optimizer(eval_actor_lr)
+    )
     strengths = tuple(float(s) for s in eval_strengths)
     return Agent(name or base.name + ("-mcep" if strengths else ""), base, strengths, opt)

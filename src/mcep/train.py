@@ -70,7 +70,8 @@ class TrainConfig:
     eval_actor_lr: float | None = None
     """Learning rate of the evaluation policies (default: the base's actor lr)."""
     reward_scale: bool = True
-    """Hopper/HalfCheetah/Walker2d: r * 1000 / (max - min episode return), as the authors."""
+    """Hopper/HalfCheetah/Walker2d: r * 1000 / (max - min episode return), as the authors' code
+    for TD3BC and AWAC (DQL never scales)."""
     progress: bool = True
     """Show a progress bar."""
     td3bc: TD3BCConfig = field(default_factory=TD3BCConfig)
@@ -288,7 +289,10 @@ class Run:
             )
         family = env_family(self.env_id)
         self.prepared = prepare_data(
-            self.dataset, self.agent.base.uses_state_normalization, cfg.reward_scale, family
+            self.dataset,
+            self.agent.base.uses_state_normalization,
+            cfg.reward_scale and self.agent.base.scales_rewards,
+            family,
         )
         self.ref = reference_scores(
             self.env_id, self.dataset.ref_min_score, self.dataset.ref_max_score
@@ -305,8 +309,10 @@ class Run:
     def initial_states(self):
         import jax
 
-        init = jax.jit(jax.vmap(self.agent.init, in_axes=(0, None)), static_argnums=1)
-        return init(self.init_keys, self.spec)
+        # One jitted single-seed init, stacked: compiles much faster than a vmapped init.
+        init = jax.jit(self.agent.init, static_argnums=1)
+        states = [init(k, self.spec) for k in self.init_keys]
+        return jax.tree.map(lambda *xs: jax.numpy.stack(xs), *states)
 
     def facts(self) -> dict:
         """What evaluating this run later needs without re-reading the dataset."""

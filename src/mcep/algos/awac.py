@@ -164,6 +164,7 @@ def make_awac(cfg: AWACConfig, lambda_target: float = 1.0) -> Algorithm:
         update=update,
         init_actor=init_actor,
         actor_optimizer=actor_opt,
+        scales_rewards=True,
         policy_loss=policy_loss,
         policy_update_due=policy_update_due,
         target_actor=lambda state: state.actor,

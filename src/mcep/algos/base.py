@@ -70,4 +70,10 @@ class Algorithm:
     # Evaluation policies start from the target policy's initial weights (AWAC's code does).
     eval_init_from_target: bool = False
     uses_state_normalization: bool = False
+    # Locomotion reward scaling r * 1000 / (max - min episode return), as the authors' code
+    # (built on jaxrl) does for TD3BC and AWAC; DQL's public code does not.
+    scales_rewards: bool = False
+    # The actor optimiser at another learning rate (for --eval-actor-lr): keeps, e.g., DQL's
+    # gradient clip.
+    make_actor_optimizer: Callable[[float], optax.GradientTransformation] = optax.adam
     config: Any = None

@@ -387,6 +387,7 @@ def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
         update=update,
         init_actor=init_actor,
         actor_optimizer=actor_opt,
+        make_actor_optimizer=lambda lr: _optimizer(lr, grad_norm),
         policy_loss=policy_loss,
         policy_update_due=policy_update_due,
         target_actor=lambda state: state.actor,

@@ -1,4 +1,4 @@
-"""TD3+BC (Fujimoto & Gu, 2021) as the MCEP authors ran it (REFERENCE.md, paper eq. 10).
+"""TD3+BC (Fujimoto & Gu, 2021) as the MCEP authors ran it (REFERENCE.md, paper eq. 4).
 
 Critic: clipped double-Q with TD3 target smoothing. Target policy: deterministic actor with
 loss  -lambda * Q1(s, pi(s)) + mean((pi(s) - a)^2),  lambda = alpha / stop_grad(mean|Q1|).
@@ -123,7 +123,7 @@ def make_td3bc(cfg: TD3BCConfig, alpha_target: float = 2.5) -> Algorithm:
             scale = jnp.abs(q1_net.apply(q1_params, batch.observations, batch.actions)).mean()
         lmbda = strength / jax.lax.stop_gradient(scale)
         bc = jnp.mean((pi - batch.actions) ** 2)
-        loss = -lmbda * q_pi.mean() + bc  # eq. 10
+        loss = -lmbda * q_pi.mean() + bc  # eq. 4 (eq. 5 for an evaluation policy)
         return loss, {"actor_loss": loss, "bc_loss": bc}
 
     def policy_update_due(step: jax.Array) -> jax.Array:
@@ -173,5 +173,6 @@ def make_td3bc(cfg: TD3BCConfig, alpha_target: float = 2.5) -> Algorithm:
         deploy_params=lambda state, actor: actor,
         act=act,
         uses_state_normalization=cfg.normalize_states,
+        scales_rewards=True,
         config=cfg,
     )
