@@ -88,8 +88,8 @@ class CollectConfig:
     """Return that defines medium (medium_fraction of it) before the run has finished;
     default: the final snapshot's evaluation return."""
     expert_step: int | None = None
-    """Export the snapshot at this step as a *provisional* expert before the run has finished
-    (marked provisional in its .json; re-export once the run reaches --steps)."""
+    """Export the snapshot at this step as expert instead of the final one (before the run
+    has finished it is marked provisional in its .json)."""
     medium_fraction: float = 1 / 3
     """Medium = first snapshot whose deterministic return reaches this fraction of expert's."""
     ref_episodes: int = 100
@@ -483,13 +483,14 @@ def export_policies(cfg: CollectConfig) -> list[Path]:
     snaps = list_snapshots(cfg.out)
     if not snaps:
         raise UserError(f"{cfg.out}: no policy snapshots yet (policies/step_*.json)")
-    final = snaps[-1] if snaps[-1]["training_step"] >= cfg.steps else None
+    finished = snaps[-1]["training_step"] >= cfg.steps
+    final = snaps[-1] if finished else None
     provisional = False
-    if final is None and cfg.expert_step is not None:
+    if cfg.expert_step is not None:
         final = next((s for s in snaps if s["training_step"] == cfg.expert_step), None)
         if final is None:
             raise UserError(f"{cfg.out}: no snapshot at step {cfg.expert_step} (--expert-step)")
-        provisional = True
+        provisional = not finished
     target = cfg.expert_return
     if target is None:
         if final is None:
@@ -508,9 +509,13 @@ def export_policies(cfg: CollectConfig) -> list[Path]:
         f" x {target:.1f} = {threshold:.1f}"
         + (" (expert_return given)" if cfg.expert_return is not None else " (final policy)"),
         "expert": f"final SAC policy at step {cfg.steps}"
-        if not provisional
-        else f"PROVISIONAL: snapshot at step {cfg.expert_step} of a run planned for "
-        f"{cfg.steps} steps (--expert-step); to be replaced by the final policy",
+        if cfg.expert_step is None
+        else f"snapshot at step {cfg.expert_step} chosen with --expert-step"
+        + (
+            f" (PROVISIONAL: the run had not reached its {cfg.steps} steps; to be replaced)"
+            if provisional
+            else ""
+        ),
     }
     for role, snap in picks:
         if snap is None:
