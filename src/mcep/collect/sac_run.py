@@ -507,7 +507,7 @@ def export_policies(cfg: CollectConfig) -> list[Path]:
     rule = {
         "medium": f"first snapshot with deterministic eval return >= {cfg.medium_fraction:.4f}"
         f" x {target:.1f} = {threshold:.1f}"
-        + (" (expert_return given)" if cfg.expert_return is not None else " (final policy)"),
+        + (" (expert_return given)" if cfg.expert_return is not None else " (expert eval return)"),
         "expert": f"final SAC policy at step {cfg.steps}"
         if cfg.expert_step is None
         else f"snapshot at step {cfg.expert_step} chosen with --expert-step"
