@@ -441,7 +441,7 @@ def make_dataset(
 class MakeConfig:
     """Make a D4RL-style dataset for Gymnasium MuJoCo v5 (no downloads)."""
 
-    name: Annotated[str, tyro.conf.Positional]
+    name: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="NAME")]
     """{hopper,halfcheetah,walker2d,humanoid}-{random,medium,medium-replay,expert,medium-expert}-v5"""
     out: Path
     """Output: the .hdf5 file (d4rl) or the Minari datasets root (minari)."""
@@ -456,8 +456,8 @@ class MakeConfig:
     policies: Path | None = None
     """Folder of behaviour policies (<env-slug>/{medium,expert}.npz); default: the committed."""
     run: Path | None = None
-    """medium-replay: a `mcep data collect` run to read replay rows from (default: a cache
-    dir, re-running SAC to the medium step when it lacks them)."""
+    """medium-replay: a `mcep data collect` run to read replay rows from (default: a cache dir,
+    where SAC is re-run to the medium step when it lacks them)."""
     progress: bool = True
     """Show progress bars."""
     results: Path | None = None

@@ -57,7 +57,7 @@ _ROWS_RE = re.compile(r"rows_(\d+)_(\d+)\.npz")
 class CollectConfig:
     """Train SAC online on a Gymnasium env; keep policy snapshots and the replay buffer."""
 
-    env_id: Annotated[str, tyro.conf.Positional]
+    env_id: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="ENV_ID")]
     """Gymnasium id, e.g. Hopper-v5."""
     out: Path
     """Run directory; an existing one is resumed from its last checkpoint."""
