@@ -115,10 +115,12 @@ def _state_bytes(run: Path) -> bytes:
 
 
 @pytest.mark.slow
-def test_resume_after_stop_is_exact(tmp_path):
-    full = train_sac(_tiny_cfg(tmp_path / "a"))
-    train_sac(_tiny_cfg(tmp_path / "b"), stop_at=700)  # dies mid-run, no final save
-    resumed = train_sac(_tiny_cfg(tmp_path / "b"))
+@pytest.mark.parametrize("buffer_size", [1_000_000, 500])  # 500: the ring wraps
+def test_resume_after_stop_is_exact(tmp_path, buffer_size):
+    full = train_sac(_tiny_cfg(tmp_path / "a", buffer_size=buffer_size))
+    # dies mid-run with no final save, then resumes from its last checkpoint (step 600)
+    train_sac(_tiny_cfg(tmp_path / "b", buffer_size=buffer_size), stop_at=700)
+    resumed = train_sac(_tiny_cfg(tmp_path / "b", buffer_size=buffer_size))
     assert serialization.to_bytes(full["state"]) == serialization.to_bytes(resumed["state"])
     ra, rb = read_rows(tmp_path / "a", 900), read_rows(tmp_path / "b", 900)
     for k in ra:
@@ -126,7 +128,7 @@ def test_resume_after_stop_is_exact(tmp_path):
     for p in sorted((tmp_path / "a" / "policies").glob("*.npz")):
         assert p.read_bytes() == (tmp_path / "b" / "policies" / p.name).read_bytes()
     # growing --steps continues the same run
-    longer = train_sac(_tiny_cfg(tmp_path / "a", steps=1000))
+    longer = train_sac(_tiny_cfg(tmp_path / "a", steps=1000, buffer_size=buffer_size))
     assert longer["step"] == 1000
 
 

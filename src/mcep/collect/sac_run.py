@@ -164,9 +164,10 @@ class Buffer:
                 raise UserError(f"{path}: rows run past the checkpoint at step {upto}")
             with np.load(path) as f:
                 rows = {k: f[k.replace("/", ".")] for k in self.ring}
-            for t in range(max(start, upto - self.capacity), end):
-                for k, v in rows.items():
-                    self.ring[k][t % self.capacity] = v[t - start]
+            lo = max(start, upto - self.capacity)
+            idx = np.arange(lo, end) % self.capacity
+            for k, v in rows.items():
+                self.ring[k][idx] = v[lo - start :]
         self.total = self.pending_start = upto
 
 
