@@ -20,6 +20,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
     ("evaluate",): ("mcep.evaluate", "main", "evaluate the latest checkpoint of a run"),
     ("demo",): ("mcep.demo", "main", "make a small dataset, train TD3BC-MCEP, print scores"),
     ("bench",): ("mcep.bench", "main", "measure update throughput at the paper's sizes"),
+    ("report",): ("mcep.report", "main", "score table over seeds and training curves of a run"),
     ("maze",): ("mcep.experiments.maze", "main", "the paper's toy maze (Figure 3)"),
     ("data", "info"): ("mcep.data.cli", "info_main", "describe a D4RL file or Minari dataset"),
     ("data", "collect"): ("mcep.collect", "collect_main", "train SAC, keep checkpoints+buffer"),

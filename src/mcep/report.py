@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
 
 import numpy as np
+import tyro
 
 
 def mean_stderr(values: Sequence[float]) -> tuple[float, float]:
@@ -29,3 +33,140 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> s
     out = ["| " + " | ".join(map(str, header)) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(map(str, r)) + " |" for r in rows]
     return "\n".join(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# run reports: score tables over seeds and training curves, from metrics.jsonl
+
+
+def read_metrics(path) -> list[dict]:
+    import json
+
+    from mcep.errors import UserError
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such metrics file (expected a run directory of mcep train)")
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            raise UserError(f"{path}:{i}: not a JSON line") from None
+    return rows
+
+
+def score_summary(rows: list[dict]) -> list[dict]:
+    """Per policy (role, strength): mean +- standard error over seeds of the last evaluation's
+    normalised score (or return, without reference scores), and of each seed's best one."""
+    evals = [r for r in rows if "policy" in r]
+    if not evals:
+        return []
+    key = "normalized_score" if evals[0].get("normalized_score") is not None else "return_mean"
+    last_step = max(r["step"] for r in evals)
+    slots = sorted({(r["policy"] != "target", r["strength"], r["policy"]) for r in evals})
+    out = []
+    for _, strength, role in slots:
+        mine = [r for r in evals if r["policy"] == role and r["strength"] == strength]
+        seeds = sorted({r["seed"] for r in mine})
+        last = [r[key] for r in mine if r["step"] == last_step]
+        best = [max(r[key] for r in mine if r["seed"] == s) for s in seeds]
+        out.append(
+            {
+                "policy": role,
+                "strength": strength,
+                "strength_name": mine[0].get("strength_name", "strength"),
+                "metric": key,
+                "step": last_step,
+                "seeds": len(seeds),
+                "episodes": mine[0].get("episodes"),
+                "last": mean_stderr(last),
+                "best": mean_stderr(best),
+                "reference_scores": mine[0].get("reference_scores"),
+                "env_id": mine[0].get("env_id"),
+            }
+        )
+    return out
+
+
+def summary_markdown(summary: list[dict], title: str) -> str:
+    if not summary:
+        return f"# {title}\n\nNo evaluation rows yet.\n"
+    s0 = summary[0]
+    what = "normalised score" if s0["metric"] == "normalized_score" else "return"
+    rows = [
+        [
+            s["policy"],
+            f"{s['strength_name']}={s['strength']:g}",
+            f"{s['last'][0]:.1f} +- {s['last'][1]:.1f}",
+            f"{s['best'][0]:.1f} +- {s['best'][1]:.1f}",
+        ]
+        for s in summary
+    ]
+    table = markdown_table(["policy", "strength", f"last {what}", f"best {what}"], rows)
+    return (
+        f"# {title}\n\n{table}\n\n{what.capitalize()} on {s0['env_id']}, mean +- standard error "
+        f"over {s0['seeds']} seeds, {s0['episodes']} episodes per evaluation; *last* = the "
+        f"evaluation at step {s0['step']}, *best* = each seed's best evaluation (optimistic). "
+        f"Reference scores: {s0['reference_scores'] or 'none (raw returns)'}.\n"
+    )
+
+
+def plot_curves(rows: list[dict], path) -> None:
+    """Evaluation curves (mean +- standard error over seeds) of every policy, to a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    evals = [r for r in rows if "policy" in r]
+    key = (
+        "normalized_score"
+        if evals and evals[0].get("normalized_score") is not None
+        else "return_mean"
+    )
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for role, strength in sorted({(r["policy"], r["strength"]) for r in evals}):
+        mine = [r for r in evals if r["policy"] == role and r["strength"] == strength]
+        steps = sorted({r["step"] for r in mine})
+        stats = [mean_stderr([r[key] for r in mine if r["step"] == s]) for s in steps]
+        m = np.array([x[0] for x in stats])
+        se = np.array([x[1] for x in stats])
+        label = f"{role} ({mine[0].get('strength_name', 'strength')}={strength:g})"
+        ax.plot(steps, m, marker="o", label=label, ls="-" if role == "evaluation" else "--")
+        ax.fill_between(steps, m - se, m + se, alpha=0.2)
+    ax.set_xlabel("updates")
+    ax.set_ylabel("normalised score" if key == "normalized_score" else "return")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+@dataclass
+class ReportConfig:
+    """Summarise a training run: score table over seeds and evaluation curves."""
+
+    run: Annotated[str, tyro.conf.Positional]
+    """Run directory written by mcep train."""
+    out: str | None = None
+    """Where to write summary.md and curves.png (default: the run directory)."""
+
+
+def main(argv: list[str]) -> int:
+    """``mcep report RUN_DIR``: score table (markdown) and training curves of a run."""
+    cfg = tyro.cli(ReportConfig, args=argv, prog="mcep report")
+    run = Path(cfg.run)
+    rows = read_metrics(run / "metrics.jsonl")
+    out = Path(cfg.out) if cfg.out else run
+    out.mkdir(parents=True, exist_ok=True)
+    text = summary_markdown(score_summary(rows), f"{run.name}")
+    (out / "summary.md").write_text(text)
+    if any("policy" in r for r in rows):
+        plot_curves(rows, out / "curves.png")
+    print(text)
+    print(f"wrote {out / 'summary.md'} and {out / 'curves.png'}")
+    return 0

@@ -1,0 +1,68 @@
+"""mcep report: means and standard errors over seeds, last vs best, from a known metrics file."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mcep.cli import main
+from mcep.report import mean_stderr, score_summary
+
+
+def eval_row(step, seed, policy, strength, score):
+    return {
+        "step": step,
+        "seed": seed,
+        "policy": policy,
+        "strength": strength,
+        "strength_name": "alpha",
+        "return_mean": 10 * score,
+        "return_std": 0.0,
+        "normalized_score": score,
+        "reference_scores": "test refs",
+        "episodes": 5,
+        "env_id": "Hopper-v5",
+    }
+
+
+ROWS = [
+    {"step": 10, "seed": 0, "critic_loss": 1.0, "actor_loss": 0.5, "q_mean": 2.0},
+    eval_row(10, 0, "target", 2.5, 40.0),
+    eval_row(10, 1, "target", 2.5, 60.0),
+    eval_row(10, 0, "evaluation", 10.0, 70.0),
+    eval_row(10, 1, "evaluation", 10.0, 50.0),
+    eval_row(20, 0, "target", 2.5, 30.0),
+    eval_row(20, 1, "target", 2.5, 50.0),
+    eval_row(20, 0, "evaluation", 10.0, 80.0),
+    eval_row(20, 1, "evaluation", 10.0, 90.0),
+]
+
+
+def test_mean_stderr_by_hand():
+    m, se = mean_stderr([1.0, 2.0, 3.0, 6.0])
+    assert m == 3.0
+    assert se == pytest.approx(np.sqrt(((4 + 1 + 0 + 9) / 3) / 4))
+    assert mean_stderr([5.0]) == (5.0, 0.0)
+
+
+def test_score_summary_last_and_best():
+    target, evaluation = score_summary(ROWS)
+    assert (target["policy"], target["strength"]) == ("target", 2.5)
+    assert target["last"] == (40.0, pytest.approx(10.0))
+    assert target["best"] == (50.0, pytest.approx(10.0))  # seeds' bests: 40, 60
+    assert evaluation["last"] == (85.0, pytest.approx(5.0))
+    assert evaluation["best"] == (85.0, pytest.approx(5.0))  # 80, 90
+    assert target["seeds"] == 2 and target["step"] == 20
+
+
+def test_report_cli_writes_table_and_plot(tmp_path, capsys):
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in ROWS))
+    assert main(["report", str(tmp_path)]) == 0
+    text = (tmp_path / "summary.md").read_text()
+    assert "| evaluation | alpha=10 | 85.0 +- 5.0 | 85.0 +- 5.0 |" in text
+    assert "over 2 seeds" in text and "test refs" in text
+    assert (tmp_path / "curves.png").stat().st_size > 1000
+    assert main(["report", str(tmp_path / "missing")]) == 2
+    assert "no such metrics file" in capsys.readouterr().err
