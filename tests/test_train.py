@@ -131,7 +131,7 @@ def test_resume_is_exact(hopper_random, tmp_path, capsys):
     # A run killed after writing rows but before its checkpoint: resume from the previous one.
     (part / "checkpoints" / "step_000000600.npz").unlink()
     with (part / "metrics.jsonl").open("a") as f:
-        f.write('{"step": 650, "seed": 0, "critic_loss": 1.0}\n')
+        f.write('{"step": 650, "seed": 0, "critic_loss": 1.0}\n{"step": 700, "se')
     assert run_cli(["train", "--resume", str(part), "--no-progress"], capsys)[0] == 0
     assert (part / "metrics.jsonl").read_text() == (full / "metrics.jsonl").read_text()
 

@@ -411,8 +411,15 @@ class MetricsLog:
     def drop_rows(self, predicate) -> None:
         if not self.path.exists():
             return
-        lines = self.path.read_text().splitlines()
-        keep = "".join(ln + "\n" for ln in lines if ln and not predicate(json.loads(ln)))
+        keep = []
+        for ln in self.path.read_text().splitlines():
+            try:
+                row = json.loads(ln)
+            except json.JSONDecodeError:  # a line cut short by a kill
+                continue
+            if not predicate(row):
+                keep.append(ln + "\n")
+        keep = "".join(keep)
         atomic_write_bytes(self.path, lambda f: f.write(keep.encode()))
 
     def write(self, rows: list[dict]) -> None:
