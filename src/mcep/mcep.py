@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mcep.algos.base import Algorithm, Batch, Params, Spec
+from mcep.algos.base import Algorithm, Batch, Params, Spec, gradient_step
 
 EVAL_STREAM = 0x3CE9  # fold-in constant separating the evaluation policies' key stream
 
@@ -81,9 +81,10 @@ class Agent:
         keys = jax.random.split(jax.random.fold_in(key, EVAL_STREAM), self.num_eval)
 
         def one(actor, opt_state, k, strength):
-            grads, info = jax.grad(loss_fn, has_aux=True)(actor, base_state, batch, k, strength)
-            updates, opt_state = self.eval_optimizer.update(grads, opt_state, actor)
-            return optax.apply_updates(actor, updates), opt_state, info["actor_loss"]
+            actor, opt_state, info = gradient_step(
+                loss_fn, actor, self.eval_optimizer, opt_state, base_state, batch, k, strength
+            )
+            return actor, opt_state, info["actor_loss"]
 
         def step_all(operand):
             actors, opt_state = operand

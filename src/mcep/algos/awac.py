@@ -25,7 +25,15 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mcep.algos.base import Algorithm, Batch, Params, Spec
+from mcep.algos.base import (
+    Algorithm,
+    Batch,
+    Params,
+    Spec,
+    every_step,
+    gradient_step,
+    soft_update,
+)
 from mcep.nets import (
     CriticEnsemble,
     TanhGaussianActor,
@@ -131,27 +139,26 @@ def make_awac(cfg: AWACConfig, lambda_target: float = 1.0) -> Algorithm:
         loss = (-q_bar - strength * log_prob).mean()  # eq. 8
         return loss, {"actor_loss": loss}
 
-    def policy_update_due(step: jax.Array) -> jax.Array:
-        return step >= 0  # every update; elementwise for a vector of steps
-
     def update(state: AWACState, batch: Batch, key: jax.Array, step: jax.Array):
         k_critic, k_actor = jax.random.split(key)
-        grads, info = jax.grad(critic_loss, has_aux=True)(state.critic, state, batch, k_critic)
-        updates, c_opt = critic_opt.update(grads, state.critic_opt, state.critic)
-        critic = optax.apply_updates(state.critic, updates)
-        state = state._replace(critic=critic, critic_opt=c_opt)
-
-        grads, pinfo = jax.grad(policy_loss, has_aux=True)(
-            state.actor, state, batch, k_actor, lambda_target
+        critic, c_opt, info = gradient_step(
+            critic_loss, state.critic, critic_opt, state.critic_opt, state, batch, k_critic
         )
-        updates, a_opt = actor_opt.update(grads, state.actor_opt, state.actor)
-        critic_target = jax.tree.map(
-            lambda t, o: (1.0 - cfg.tau) * t + cfg.tau * o, state.critic_target, critic
+        state = state._replace(critic=critic, critic_opt=c_opt)
+        actor, a_opt, pinfo = gradient_step(
+            policy_loss,
+            state.actor,
+            actor_opt,
+            state.actor_opt,
+            state,
+            batch,
+            k_actor,
+            lambda_target,
         )
         state = state._replace(
-            actor=optax.apply_updates(state.actor, updates),
+            actor=actor,
             actor_opt=a_opt,
-            critic_target=critic_target,
+            critic_target=soft_update(state.critic_target, critic, cfg.tau),
         )
         return state, {**info, "actor_loss": pinfo["actor_loss"]}
 
@@ -166,7 +173,7 @@ def make_awac(cfg: AWACConfig, lambda_target: float = 1.0) -> Algorithm:
         actor_optimizer=actor_opt,
         scales_rewards=True,
         policy_loss=policy_loss,
-        policy_update_due=policy_update_due,
+        policy_update_due=every_step,
         target_actor=lambda state: state.actor,
         deploy_params=lambda state, actor: actor,
         act=act,

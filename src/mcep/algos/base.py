@@ -77,3 +77,23 @@ class Algorithm:
     # gradient clip.
     make_actor_optimizer: Callable[[float], optax.GradientTransformation] = optax.adam
     config: Any = None
+
+
+def gradient_step(loss_fn, params: Params, optimizer, opt_state, *args):
+    """One optimiser step on ``loss_fn(params, *args) -> (loss, info)``.
+
+    Returns (new params, new optimiser state, info).
+    """
+    grads, info = jax.grad(loss_fn, has_aux=True)(params, *args)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, info
+
+
+def soft_update(target: Params, online: Params, tau: float) -> Params:
+    """Polyak averaging: target <- (1 - tau) target + tau online."""
+    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+def every_step(step: jax.Array) -> jax.Array:
+    """``policy_update_due`` of algorithms without a policy delay (elementwise on step arrays)."""
+    return step >= 0

@@ -26,7 +26,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mcep.algos.base import Algorithm, Batch, Params, Spec
+from mcep.algos.base import (
+    Algorithm,
+    Batch,
+    Params,
+    Spec,
+    every_step,
+    gradient_step,
+    soft_update,
+)
 from mcep.nets import DiffusionNoiseNet, MishCriticEnsemble
 
 MAX_ACTION = 1.0  # the loop's action range (D4RL locomotion)
@@ -327,21 +335,15 @@ def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
         loss = bc + strength * q_loss
         return loss, {"actor_loss": loss, "bc_loss": bc, "q_loss": q_loss}
 
-    def policy_update_due(step: jax.Array) -> jax.Array:
-        return step >= 0  # every update; elementwise for a vector of steps
-
     def update(state: DQLState, batch: Batch, key: jax.Array, step: jax.Array):
         k_critic, k_actor = jax.random.split(key)
-        grads, info = jax.grad(critic_loss, has_aux=True)(state.critic, state, batch, k_critic)
-        updates, c_opt = critic_opt.update(grads, state.critic_opt, state.critic)
-        critic = optax.apply_updates(state.critic, updates)
-        state = state._replace(critic=critic, critic_opt=c_opt)
-
-        grads, pinfo = jax.grad(policy_loss, has_aux=True)(
-            state.actor, state, batch, k_actor, eta_target
+        critic, c_opt, info = gradient_step(
+            critic_loss, state.critic, critic_opt, state.critic_opt, state, batch, k_critic
         )
-        updates, a_opt = actor_opt.update(grads, state.actor_opt, state.actor)
-        actor = optax.apply_updates(state.actor, updates)
+        state = state._replace(critic=critic, critic_opt=c_opt)
+        actor, a_opt, pinfo = gradient_step(
+            policy_loss, state.actor, actor_opt, state.actor_opt, state, batch, k_actor, eta_target
+        )
 
         # ``step`` is shared by all vmapped seeds, so this stays a real branch.
         ema_due = (step >= cfg.ema_start) & (step % cfg.ema_every == 0)
@@ -353,9 +355,7 @@ def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
             lambda ema: ema,
             state.actor_ema,
         )
-        critic_target = jax.tree.map(
-            lambda t, o: (1.0 - cfg.tau) * t + cfg.tau * o, state.critic_target, critic
-        )
+        critic_target = soft_update(state.critic_target, critic, cfg.tau)
         state = state._replace(
             actor=actor, actor_opt=a_opt, actor_ema=actor_ema, critic_target=critic_target
         )
@@ -389,7 +389,7 @@ def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
         actor_optimizer=actor_opt,
         make_actor_optimizer=lambda lr: _optimizer(lr, grad_norm),
         policy_loss=policy_loss,
-        policy_update_due=policy_update_due,
+        policy_update_due=every_step,
         target_actor=lambda state: state.actor,
         deploy_params=deploy_params,
         act=act,

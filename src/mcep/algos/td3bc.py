@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mcep.algos.base import Algorithm, Batch, Params, Spec
+from mcep.algos.base import Algorithm, Batch, Params, Spec, gradient_step, soft_update
 from mcep.nets import Critic, CriticEnsemble, DeterministicActor
 
 
@@ -58,10 +58,6 @@ def first_critic(critic_params: Params) -> Params:
     """Q1's parameters out of a CriticEnsemble's stacked parameters."""
     inner = critic_params["params"]["VmapCritic_0"]
     return {"params": jax.tree.map(lambda x: x[0], inner)}
-
-
-def soft_update(target: Params, online: Params, tau: float) -> Params:
-    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
 def make_td3bc(cfg: TD3BCConfig, alpha_target: float = 2.5) -> Algorithm:
@@ -132,16 +128,22 @@ def make_td3bc(cfg: TD3BCConfig, alpha_target: float = 2.5) -> Algorithm:
         return (step + 1) % cfg.policy_delay == 0
 
     def update(state: TD3BCState, batch: Batch, key: jax.Array, step: jax.Array):
-        grads, info = jax.grad(critic_loss, has_aux=True)(state.critic, state, batch, key)
-        updates, c_opt = critic_opt.update(grads, state.critic_opt, state.critic)
-        state = state._replace(critic=optax.apply_updates(state.critic, updates), critic_opt=c_opt)
+        critic, c_opt, info = gradient_step(
+            critic_loss, state.critic, critic_opt, state.critic_opt, state, batch, key
+        )
+        state = state._replace(critic=critic, critic_opt=c_opt)
 
         def policy_step(state: TD3BCState):
-            grads, pinfo = jax.grad(policy_loss, has_aux=True)(
-                state.actor, state, batch, key, alpha_target
+            actor, a_opt, pinfo = gradient_step(
+                policy_loss,
+                state.actor,
+                actor_opt,
+                state.actor_opt,
+                state,
+                batch,
+                key,
+                alpha_target,
             )
-            updates, a_opt = actor_opt.update(grads, state.actor_opt, state.actor)
-            actor = optax.apply_updates(state.actor, updates)
             state = state._replace(
                 actor=actor,
                 actor_opt=a_opt,
