@@ -66,6 +66,8 @@ def _fmt(value: Any) -> str:
         return "-"
     if isinstance(value, float):
         return f"{value:.6g}" if math.isfinite(value) else str(value)
+    if isinstance(value, list) and len(value) > 8:  # e.g. a small bias vector of policy weights
+        return f"array ({len(value)},)"
     if isinstance(value, (list, dict)):
         return json.dumps(value)
     return str(value)

@@ -367,6 +367,10 @@ def write_d4rl(
                 meta = f.require_group("metadata")
                 for key, value in metadata.items():
                     _write_meta(meta, key, value)
+        # mkstemp makes 0o600 files; give the dataset the permissions open() would.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
