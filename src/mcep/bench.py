@@ -33,8 +33,11 @@ class BenchConfig:
     transitions: int = 1_000_000
     """Synthetic dataset size held in memory."""
     obs_dim: int = 17
+    """Observation size of the synthetic data (17 = HalfCheetah/Walker2d)."""
     act_dim: int = 6
+    """Action size of the synthetic data."""
     batch_size: int = 256
+    """Transitions per update."""
     json: bool = False
     """Print only the JSON line."""
 
