@@ -76,6 +76,12 @@ class Algorithm:
     # The actor optimiser at another learning rate (for --eval-actor-lr): keeps, e.g., DQL's
     # gradient clip.
     make_actor_optimizer: Callable[[float], optax.GradientTransformation] = optax.adam
+    # For inference-time action selection (argmax / softmax over candidate actions) and Q
+    # diagnostics: the critic's parameters out of a base state, and
+    # q_value(critic_params, obs (B, obs_dim), actions (B, act_dim)) -> (B,), the pessimistic
+    # (min over the ensemble) value. None for algorithms without a critic (BC).
+    critic_params: Callable[[State], Params] | None = None
+    q_value: Callable[[Params, jax.Array, jax.Array], jax.Array] | None = None
     config: Any = None
 
 
