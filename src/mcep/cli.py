@@ -25,6 +25,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
     ("data", "info"): ("mcep.data.cli", "info_main", "describe a D4RL file or Minari dataset"),
     ("data", "collect"): ("mcep.collect", "collect_main", "train SAC, keep checkpoints+buffer"),
     ("data", "make"): ("mcep.collect", "make_main", "make a D4RL-style dataset"),
+    ("data", "runs"): ("mcep.collect.progress", "runs_main", "where SAC collection runs stand"),
 }
 
 
