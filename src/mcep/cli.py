@@ -37,6 +37,30 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+def _tidy_tyro_help() -> None:
+    """Make tyro join the continuation lines of multi-line field docstrings.
+
+    tyro 1.0 removes single line breaks *before* it dedents a field's docstring, so every
+    indented continuation line starts a new line in ``--help``. Dedenting first (what
+    ``inspect.cleandoc`` does) gives flowing paragraphs. Harmless if tyro changes.
+    """
+    import inspect
+
+    try:
+        from tyro import _strings
+    except ImportError:  # pragma: no cover
+        return
+    original = getattr(_strings, "remove_single_line_breaks", None)
+    if original is None or getattr(original, "_mcep_tidy", False):
+        return
+
+    def tidy(helptext: str) -> str:
+        return original(inspect.cleandoc(helptext))
+
+    tidy._mcep_tidy = True  # type: ignore[attr-defined]
+    _strings.remove_single_line_breaks = tidy
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
@@ -62,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mcep: error: unknown command {' '.join(argv[:2])!r}\n", file=sys.stderr)
         print(_usage(), file=sys.stderr)
         return 2
+    _tidy_tyro_help()
     try:
         func = getattr(importlib.import_module(module_name), func_name)
         return int(func(rest) or 0)

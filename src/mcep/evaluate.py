@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import tyro
@@ -27,6 +28,32 @@ class EvaluateConfig:
     """Episode j resets its environment with seed env_seed + j."""
     json: bool = False
     """Print one JSON object per evaluated policy and seed instead of a table."""
+    select: Literal["none", "argmax", "softmax"] = "none"
+    """Inference-time action selection (paper section 5.4): none = each policy's own action;
+    argmax = the highest min-ensemble-Q of --candidates candidates; softmax = one drawn with
+    probability softmax(Q / --temperature) (Critic Weighted Policy)."""
+    candidates: int = 50
+    """With --select argmax/softmax: candidate actions per observation."""
+    noise_std: float = 0.05
+    """With --select argmax/softmax and noise candidates: std of the Gaussian noise added to
+    the policy's action (then clipped to [-1, 1])."""
+    temperature: float = 1.0
+    """With --select softmax: temperature of the softmax over Q."""
+    candidate_mode: Literal["auto", "noise", "sample"] = "auto"
+    """With --select argmax/softmax: noise = policy action + Gaussian noise; sample = draws of
+    a stochastic policy (AWAC, DQL); auto = sample where the policy is stochastic, else noise."""
+
+    def selection(self):
+        """These flags as a :class:`mcep.selection.SelectionConfig`."""
+        from mcep.selection import SelectionConfig
+
+        return SelectionConfig(
+            method=self.select,
+            num_candidates=self.candidates,
+            noise_std=self.noise_std,
+            temperature=self.temperature,
+            candidates=self.candidate_mode,
+        )
 
 
 def load_latest(run_dir: Path):
@@ -84,6 +111,13 @@ def main(argv: list[str]) -> int:
 
     from mcep.envs.scores import RefScores, normalized_score
     from mcep.report import format_table, mean_stderr
+    from mcep.selection import (
+        check_selection,
+        describe,
+        make_selecting_policy_fn,
+        selection_params,
+        selection_record,
+    )
     from mcep.train import evaluate_states, make_policy_fn
 
     args = tyro.cli(EvaluateConfig, args=argv, prog="mcep evaluate")
@@ -91,6 +125,15 @@ def main(argv: list[str]) -> int:
         raise UserError(f"--episodes must be positive, got {args.episodes}")
     run_dir = Path(args.run)
     cfg, facts, agent, states, mean, std, step = load_latest(run_dir)
+    selection = args.selection()
+    try:
+        check_selection(agent, selection)
+    except ValueError as err:
+        raise UserError(
+            f"{run_dir} ({cfg.algo}): {err} (given --select {args.select} --candidates "
+            f"{args.candidates} --candidate-mode {args.candidate_mode} --noise-std "
+            f"{args.noise_std:g} --temperature {args.temperature:g})"
+        ) from None
     if args.policy is not None:
         try:
             chosen = select_slots(agent.slots, args.policy)
@@ -100,7 +143,11 @@ def main(argv: list[str]) -> int:
         chosen = list(range(len(agent.slots)))
     ref = facts.get("reference_scores")
     ref = RefScores(ref["min"], ref["max"], ref["source"]) if ref else None
-    policy_fn = make_policy_fn(agent, mean, std)
+    if selection.method == "none":  # exactly what training-time evaluation deploys
+        policy_fn, deploy = make_policy_fn(agent, mean, std), None
+    else:
+        policy_fn = make_selecting_policy_fn(agent, mean, std, selection)
+        deploy = functools.partial(selection_params, agent)
     returns = evaluate_states(
         agent,
         states,
@@ -109,7 +156,9 @@ def main(argv: list[str]) -> int:
         args.episodes,
         args.env_seed,
         jax.random.PRNGKey(args.env_seed),
+        deploy=deploy,
     )
+    selected = selection_record(agent, selection)
     records = []
     for i, seed in enumerate(cfg.seed_list):
         for j in chosen:
@@ -127,6 +176,7 @@ def main(argv: list[str]) -> int:
                     "episodes": args.episodes,
                     "env_id": facts["env_id"],
                     "reference_scores": ref.source if ref else None,
+                    "selection": selected,
                 }
             )
     if args.json:
@@ -148,6 +198,7 @@ def main(argv: list[str]) -> int:
         f"{run_dir} ({cfg.algo}), checkpoint at step {step}, {facts['env_id']}, "
         f"{args.episodes} episodes per policy and seed"
     )
+    print(f"action selection: {describe(agent, selection)}")
     print(format_table(["seed", "policy", name, "return (mean +- std)", "normalized"], rows))
     if len(cfg.seed_list) > 1:
         summary = []

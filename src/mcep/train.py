@@ -18,7 +18,12 @@ from typing import Any, get_type_hints
 import numpy as np
 
 from mcep.algos.awac import AWACConfig
+from mcep.algos.bc import BCConfig
+from mcep.algos.cql import CQLConfig
+from mcep.algos.crr import CRRConfig
 from mcep.algos.dql import DQLConfig
+from mcep.algos.eql import EQLConfig
+from mcep.algos.iql import IQLConfig
 from mcep.algos.td3bc import TD3BCConfig
 from mcep.checkpoint import atomic_write_bytes
 from mcep.errors import UserError
@@ -31,8 +36,9 @@ class TrainConfig:
     """Train an offline RL agent on a dataset and evaluate every policy in its environment."""
 
     algo: str = "td3bc-mcep"
-    """Algorithm: td3bc, td3bc-mcep, awac, awac-mcep, dql, dql-mcep (X-mcep = the MCEP plug-in
-    around base X)."""
+    """Algorithm. With MCEP variants (X-mcep = the MCEP plug-in around base X): td3bc, awac,
+    dql, iql, eql, crr. Without: cql, bc, and bc-10 (BC on the top --bc-top-fraction
+    episodes)."""
     dataset: str = ""
     """D4RL HDF5 file, Minari dataset directory, or Minari dataset id."""
     env: str | None = None
@@ -67,11 +73,28 @@ class TrainConfig:
     """DQL: eta, the Q-term weight of the target policy (default 1.0)."""
     eta_eval: tuple[float, ...] | None = None
     """DQL-MCEP: eta of each evaluation policy, all trained at once (default 2.5)."""
+    cql_min_q_weight: float | None = None
+    """CQL: alpha, the weight of the conservative (min-Q) term in the critic loss (default
+    5.0, the official Gym-MuJoCo value). CQL has no MCEP variant: its actor is unconstrained."""
+    crr_beta_target: float | None = None
+    """CRR: beta, the temperature of the target policy's weights exp(A / beta) (default 1.0;
+    smaller = milder)."""
+    crr_beta_eval: tuple[float, ...] | None = None
+    """CRR-MCEP: beta of each evaluation policy, all trained at once (default 0.6)."""
+    beta_target: float | None = None
+    """IQL / EQL: beta, the inverse temperature of the target policy's AWR weights
+    exp(beta * (Q - V)) (default 3.0 for both, the official locomotion configs; larger =
+    milder)."""
+    beta_eval: tuple[float, ...] | None = None
+    """IQL-MCEP / EQL-MCEP: beta of each evaluation policy, all trained at once (default 10.0
+    for both, our choice)."""
+    bc_top_fraction: float = 0.1
+    """bc-10: train on this fraction of the dataset's episodes, those with the highest returns."""
     eval_actor_lr: float | None = None
     """Learning rate of the evaluation policies (default: the base's actor lr)."""
     reward_scale: bool = True
     """Hopper/HalfCheetah/Walker2d: r * 1000 / (max - min episode return), as the authors' code
-    for TD3BC and AWAC (DQL never scales)."""
+    for TD3BC and AWAC and the official IQL and EQL code (DQL and BC never scale)."""
     progress: bool = True
     """Show a progress bar."""
     td3bc: TD3BCConfig = field(default_factory=TD3BCConfig)
@@ -80,6 +103,16 @@ class TrainConfig:
     """AWAC hyper-parameters (used by awac and awac-mcep)."""
     dql: DQLConfig = field(default_factory=DQLConfig)
     """Diffusion-QL hyper-parameters (used by dql and dql-mcep)."""
+    cql: CQLConfig = field(default_factory=CQLConfig)
+    """CQL hyper-parameters (used by cql)."""
+    crr: CRRConfig = field(default_factory=CRRConfig)
+    """CRR hyper-parameters (used by crr and crr-mcep)."""
+    bc: BCConfig = field(default_factory=BCConfig)
+    """BC hyper-parameters (used by bc and bc-10)."""
+    iql: IQLConfig = field(default_factory=IQLConfig)
+    """IQL hyper-parameters (used by iql and iql-mcep)."""
+    eql: EQLConfig = field(default_factory=EQLConfig)
+    """Extreme Q-learning (X-QL) hyper-parameters (used by eql and eql-mcep)."""
 
     @property
     def seed_list(self) -> tuple[int, ...]:
@@ -228,13 +261,17 @@ def make_policy_fn(agent, obs_mean, obs_std):
     return jax.jit(act_all)
 
 
-def evaluate_states(agent, states, policy_fn, env_id, episodes, seed, key):
-    """Returns (S, 1+K, E) of every seed's every policy, all episodes stepped together."""
+def evaluate_states(agent, states, policy_fn, env_id, episodes, seed, key, deploy=None):
+    """Returns (S, 1+K, E) of every seed's every policy, all episodes stepped together.
+
+    ``deploy(state)`` -> what ``policy_fn`` takes per slot, stacked on a leading slot axis
+    (default ``agent.deploy_params``; ``mcep.selection.selection_params`` adds the critic).
+    """
     import jax
 
     from mcep.rollout import evaluate_policies
 
-    params = jax.vmap(agent.deploy_params)(states)
+    params = jax.vmap(deploy or agent.deploy_params)(states)
     n_seeds, n_slots = jax.tree.leaves(params)[0].shape[:2]
     flat = jax.tree.map(lambda x: x.reshape((n_seeds * n_slots, *x.shape[2:])), params)
     calls = [0]
@@ -275,7 +312,15 @@ class Run:
         if len(set(cfg.seed_list)) != len(cfg.seed_list):
             raise UserError(f"--seeds {' '.join(map(str, cfg.seed_list))}: seeds must differ")
         self.agent = build_agent(cfg.algo, cfg)
+        top_fraction = cfg.bc_top_fraction if self.agent.base.name == "bc-10" else None
+        if top_fraction is not None and not 0.0 < top_fraction <= 1.0:
+            raise UserError(f"--bc-top-fraction must be in (0, 1], got {top_fraction}")
         self.dataset = load_dataset(cfg.dataset)
+        if top_fraction is not None:
+            from mcep.data.filters import top_fraction_episodes
+
+            # Before the state statistics: bc-10 standardises with its own subset's.
+            self.dataset = top_fraction_episodes(self.dataset, top_fraction)
         self.env_id = cfg.env or self.dataset.env_id
         if not self.env_id:
             raise UserError(f"{cfg.dataset}: the dataset names no environment; pass --env ENV_ID")
@@ -330,6 +375,12 @@ class Run:
                 "transitions": len(ds),
                 "episodes": ds.num_episodes,
                 "return_mean": float(ds.episode_returns.mean()) if ds.num_episodes else None,
+                # bc-10: what the top-fraction filter kept (the numbers above are after it).
+                **{
+                    k: ds.metadata[k]
+                    for k in ("top_fraction", "episodes_before_filter")
+                    if k in ds.metadata
+                },
             },
             "slots": [list(s) for s in self.agent.slots],
         }

@@ -110,6 +110,10 @@ def make_awac(cfg: AWACConfig, lambda_target: float = 1.0) -> Algorithm:
         mean, _ = dist(actor_params, obs)
         return jnp.tanh(mean)
 
+    def sample(actor_params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
+        mean, log_std = dist(actor_params, obs)
+        return tanh_gaussian_sample(mean, log_std, key)[0]
+
     def critic_loss(critic_params, state: AWACState, batch: Batch, key):
         mean, log_std = dist(state.actor, batch.next_observations)
         next_action, _ = tanh_gaussian_sample(mean, log_std, key)
@@ -180,5 +184,10 @@ def make_awac(cfg: AWACConfig, lambda_target: float = 1.0) -> Algorithm:
         eval_policy_loss=eval_policy_loss,
         eval_init_from_target=True,
         uses_state_normalization=cfg.normalize_states,
+        # Action selection scores with the online critic, the one both actors train against
+        # (the paper does not say which).
+        critic_params=lambda state: state.critic,
+        q_value=lambda critic, obs, actions: critic_net.apply(critic, obs, actions).min(axis=0),
+        sample=sample,
         config=cfg,
     )

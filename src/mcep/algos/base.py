@@ -70,6 +70,10 @@ class Algorithm:
     # Evaluation policies start from the target policy's initial weights (AWAC's code does).
     eval_init_from_target: bool = False
     uses_state_normalization: bool = False
+    # False for algorithms without a critic to train evaluation policies against (BC), or
+    # whose actor has no policy constraint to relax (CQL): the registry refuses
+    # "<name>-mcep" for them.
+    supports_mcep: bool = True
     # Locomotion reward scaling r * 1000 / (max - min episode return), as the authors' code
     # (built on jaxrl) does for TD3BC and AWAC; DQL's public code does not.
     scales_rewards: bool = False
@@ -82,6 +86,10 @@ class Algorithm:
     # (min over the ensemble) value. None for algorithms without a critic (BC).
     critic_params: Callable[[State], Params] | None = None
     q_value: Callable[[Params, jax.Array, jax.Array], jax.Array] | None = None
+    # sample(deploy_params, obs (B, obs_dim), key) -> actions (B, act_dim): one draw of a
+    # stochastic policy per observation (candidates for action selection); None for
+    # deterministic actors.
+    sample: Callable[[Params, jax.Array, jax.Array], jax.Array] | None = None
     config: Any = None
 
 

@@ -395,5 +395,10 @@ def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
         act=act,
         eval_init_from_target=cfg.eval_init_from_target,
         uses_state_normalization=cfg.normalize_states,
+        # The target critics, as the public code's own selection in ``act`` uses them.
+        critic_params=lambda state: state.critic_target,
+        q_value=lambda critic, obs, actions: critic_net.apply(critic, obs, actions).min(axis=0),
+        # One raw draw of the reverse chain, without ``act``'s own Q-based pick.
+        sample=lambda params, obs, key: sample(params["actor"], obs, key),
         config=cfg,
     )

@@ -176,5 +176,9 @@ def make_td3bc(cfg: TD3BCConfig, alpha_target: float = 2.5) -> Algorithm:
         act=act,
         uses_state_normalization=cfg.normalize_states,
         scales_rewards=True,
+        # Action selection scores with the online critic, the one both actors train against
+        # (the paper does not say which; TD3BC has no selection of its own).
+        critic_params=lambda state: state.critic,
+        q_value=lambda critic, obs, actions: critic_net.apply(critic, obs, actions).min(axis=0),
         config=cfg,
     )

@@ -123,7 +123,7 @@ def plot_runs(runs: list[Path], path: Path) -> None:
     from mcep.checkpoint import atomic_write_bytes
 
     fig, axes = plt.subplots(1, len(runs), figsize=(4.2 * len(runs), 3.2), squeeze=False)
-    for ax, run in zip(axes[0], runs):
+    for ax, run in zip(axes[0], runs, strict=True):
         cfg, rows = read_progress(run)
         steps = [r["step"] for r in rows]
         ax.plot(steps, [r["eval_return"] for r in rows], label="eval (deterministic)")

@@ -1,0 +1,200 @@
+"""Critic Regularized Regression (Wang et al., 2020), the "exp" variant, and CRR-MCEP.
+
+The MCEP authors implemented CRR exp after Acme; this follows Acme's losses with the changes
+the MCEP paper states for all its re-implementations (appendix: clipped double-Q, jaxrl-style
+soft target updates):
+
+Critic: twin Q (Acme: one) with a soft-updated target (tau 0.005; Acme copies every 100
+steps), bootstrapping from one sample of the current policy at s' (Acme: of its periodic
+target copy), min over the two target critics, no entropy term. Mean squared TD error averaged
+over both critics (Acme's 0.5 factor only rescales the gradient, which Adam undoes).
+
+Policy: tanh-Gaussian, advantage-weighted maximum likelihood (CRR eq. 3 with f = exp)
+
+    -(w * log pi(a|s)).mean(),  w = min(exp(A / beta), 20),  no gradient through w,
+    A = Q(s, a) - (1/m) sum_j Q(s, a_j),  a_j ~ pi(s), m = 4,
+
+with Q the pessimistic min of the two critics. The policy step runs every update, after the
+critic step and against the updated critic (as the jaxrl-based AWAC here; Acme computes both
+from the same parameters). Deployment: tanh(mean).
+
+MCEP strength: beta. beta -> infinity gives w = 1, plain behaviour cloning (the strongest
+constraint); small beta puts all the weight on the highest-advantage data actions, so *smaller
+beta is milder*, exactly like AWAC's lambda. The target policy uses beta = 1.0 (the paper's
+selected value); evaluation policies default to beta = 0.6, the milder neighbour of 1.0 in
+the paper's own CRR grid {0.1, 0.6, 0.8, 1.0, 1.2, 5.0} and the same ratio as AWAC-MCEP's
+0.6 vs 1.0. Evaluation policies use the same loss (CRR has no separate evaluation
+objective).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from mcep.algos.awac import advantage_weights
+from mcep.algos.base import (
+    Algorithm,
+    Batch,
+    Params,
+    Spec,
+    every_step,
+    gradient_step,
+    soft_update,
+)
+from mcep.nets import (
+    CriticEnsemble,
+    TanhGaussianActor,
+    tanh_gaussian_log_prob,
+    tanh_gaussian_sample,
+)
+
+
+@dataclass(frozen=True)
+class CRRConfig:
+    """CRR(-MCEP) hyper-parameters (defaults: Acme's CRR, with the MCEP paper's twin critics)."""
+
+    actor_lr: float = 3e-4
+    """Adam learning rate of the target policy (and, unless overridden, evaluation policies)."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the twin critics."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes of the actors and critics (ReLU)."""
+    discount: float = 0.99
+    """Discount factor gamma."""
+    tau: float = 0.005
+    """Soft target-update rate of the target critics (every step)."""
+    num_samples: int = 4
+    """Policy samples m per state for the value baseline of the advantage."""
+    max_weight: float = 20.0
+    """Upper clip of the weights exp(A / beta) (Acme's ratio_upper_bound)."""
+    normalize_states: bool = False
+    """Standardise observations with the dataset's mean and std (the MCEP paper's CRR does
+    not)."""
+
+
+class CRRState(NamedTuple):
+    critic: Params
+    critic_target: Params
+    critic_opt: optax.OptState
+    actor: Params
+    actor_opt: optax.OptState
+
+
+def crr_weights(adv: jax.Array, beta: float | jax.Array, max_weight: float) -> jax.Array:
+    """w = min(exp(A / beta), max_weight), treated as a constant (CRR eq. 3, f = exp)."""
+    return advantage_weights(adv, beta, max_weight)
+
+
+def make_crr(cfg: CRRConfig, beta_target: float = 1.0) -> Algorithm:
+    actor_opt = optax.adam(cfg.actor_lr)
+    critic_opt = optax.adam(cfg.critic_lr)
+    critic_net = CriticEnsemble(cfg.hidden, num=2)
+
+    # The act dimension is fixed by init; actor modules are rebuilt from the parameter shapes.
+    def _actor(params: Params) -> TanhGaussianActor:
+        return TanhGaussianActor(params["params"]["Dense_0"]["bias"].shape[-1], cfg.hidden)
+
+    def dist(actor_params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return _actor(actor_params).apply(actor_params, obs)
+
+    def init_actor(key: jax.Array, spec: Spec) -> Params:
+        return TanhGaussianActor(spec.act_dim, cfg.hidden).init(key, jnp.zeros((1, spec.obs_dim)))
+
+    def init(key: jax.Array, spec: Spec) -> CRRState:
+        k_actor, k_critic = jax.random.split(key)
+        actor = init_actor(k_actor, spec)
+        critic = critic_net.init(
+            k_critic, jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
+        )
+        return CRRState(
+            critic=critic,
+            critic_target=critic,
+            critic_opt=critic_opt.init(critic),
+            actor=actor,
+            actor_opt=actor_opt.init(actor),
+        )
+
+    def act(actor_params: Params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
+        mean, _ = dist(actor_params, obs)
+        return jnp.tanh(mean)
+
+    def sample(actor_params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
+        return tanh_gaussian_sample(*dist(actor_params, obs), key)[0]
+
+    def min_q(critic_params, obs, actions):
+        return critic_net.apply(critic_params, obs, actions).min(axis=0)
+
+    def critic_loss(critic_params, state: CRRState, batch: Batch, key):
+        next_action = sample(state.actor, batch.next_observations, key)
+        next_q = min_q(state.critic_target, batch.next_observations, next_action)
+        target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_q
+        q = critic_net.apply(critic_params, batch.observations, batch.actions)
+        loss = jnp.mean((q - jax.lax.stop_gradient(target)) ** 2)
+        return loss, {"critic_loss": loss, "q_mean": q[0].mean()}
+
+    def advantage(mean, log_std, critic_params, batch: Batch, key):
+        """A(s, a_data) = Q(s, a_data) - mean of Q(s, a_j) over m samples a_j ~ pi(s)."""
+        shape = (cfg.num_samples, *mean.shape)
+        samples, _ = tanh_gaussian_sample(
+            jnp.broadcast_to(mean, shape), jnp.broadcast_to(log_std, shape), key
+        )
+        obs_rep = jnp.broadcast_to(batch.observations, (cfg.num_samples, *batch.observations.shape))
+        value = min_q(critic_params, obs_rep, samples).mean(axis=0)
+        return min_q(critic_params, batch.observations, batch.actions) - value
+
+    def policy_loss(actor_params, state: CRRState, batch: Batch, key, strength):
+        mean, log_std = dist(actor_params, batch.observations)
+        adv = advantage(mean, log_std, state.critic, batch, key)
+        w = crr_weights(adv, strength, cfg.max_weight)
+        loss = -(w * tanh_gaussian_log_prob(mean, log_std, batch.actions)).mean()
+        return loss, {"actor_loss": loss, "weight_mean": w.mean()}
+
+    def update(state: CRRState, batch: Batch, key: jax.Array, step: jax.Array):
+        k_critic, k_actor = jax.random.split(key)
+        critic, c_opt, info = gradient_step(
+            critic_loss, state.critic, critic_opt, state.critic_opt, state, batch, k_critic
+        )
+        state = state._replace(critic=critic, critic_opt=c_opt)
+        actor, a_opt, pinfo = gradient_step(
+            policy_loss, state.actor, actor_opt, state.actor_opt, state, batch, k_actor, beta_target
+        )
+        state = state._replace(
+            actor=actor,
+            actor_opt=a_opt,
+            critic_target=soft_update(state.critic_target, critic, cfg.tau),
+        )
+        return state, {
+            **info,
+            "actor_loss": pinfo["actor_loss"],
+            "weight_mean": pinfo["weight_mean"],
+        }
+
+    return Algorithm(
+        name="crr",
+        strength_name="beta",
+        target_strength=beta_target,
+        default_eval_strength=0.6,
+        init=init,
+        update=update,
+        init_actor=init_actor,
+        actor_optimizer=actor_opt,
+        policy_loss=policy_loss,
+        policy_update_due=every_step,
+        target_actor=lambda state: state.actor,
+        deploy_params=lambda state, actor: actor,
+        act=act,
+        uses_state_normalization=cfg.normalize_states,
+        # Acme trains on raw rewards.
+        scales_rewards=False,
+        # Action selection (the paper's CRR-CWP / CRR-argmax) scores with the online critic,
+        # the one the actors train against.
+        critic_params=lambda state: state.critic,
+        q_value=lambda critic, obs, actions: min_q(critic, obs, actions),
+        sample=sample,
+        config=cfg,
+    )
