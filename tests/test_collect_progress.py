@@ -58,3 +58,42 @@ def test_missing_progress_is_a_one_line_error(tmp_path, capsys):
     assert main(["data", "runs", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "progress.jsonl: not found" in err and err.count("\n") == 1
+
+
+def test_policies_table_from_their_json(tmp_path, capsys):
+    env = tmp_path / "toy-v0"
+    env.mkdir()
+    (env / "random.json").write_text(
+        json.dumps({"env_id": "Toy-v0", "ref_min_score": -1.25, "ref_episodes": 100})
+    )
+    (env / "expert.json").write_text(
+        json.dumps(
+            {
+                "env_id": "Toy-v0",
+                "algorithm": "SAC",
+                "training_step": 5000,
+                "policy_return": 42.04,
+                "policy_return_episodes": 100,
+                "provisional": True,
+                "weights_sha256": "ab" * 32,
+            }
+        )
+    )
+    out = tmp_path / "p.md"
+    assert main(["data", "policies", "--dir", str(tmp_path), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| Toy-v0 | random | None | - | -1.2 (100) | - |" in text  # random row first
+    assert "| Toy-v0 | expert **provisional** | SAC | 5000 | 42.0 (100) | abababababab |" in text
+    assert text.index("| random") < text.index("| expert")
+    assert f"mcep data policies --dir {tmp_path} --out {out}" in text
+
+
+def test_committed_policies_listed():
+    from mcep.collect.policies import ASSETS
+    from mcep.collect.progress import policy_rows
+
+    rows = {(r["env_id"], r["role"]): r for r in policy_rows(ASSETS)}
+    medium = json.loads((ASSETS / "hopper-v5" / "medium.json").read_text())
+    assert rows[("Hopper-v5", "medium")]["training_step"] == medium["training_step"]
+    assert rows[("Hopper-v5", "medium")]["return"] == medium["policy_return"]
+    assert ("Hopper-v5", "expert") in rows and ("Walker2d-v5", "random") in rows

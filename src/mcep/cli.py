@@ -26,6 +26,11 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
     ("data", "collect"): ("mcep.collect", "collect_main", "train SAC, keep checkpoints+buffer"),
     ("data", "make"): ("mcep.collect", "make_main", "make a D4RL-style dataset"),
     ("data", "runs"): ("mcep.collect.progress", "runs_main", "where SAC collection runs stand"),
+    ("data", "policies"): (
+        "mcep.collect.progress",
+        "policies_main",
+        "committed behaviour policies",
+    ),
 }
 
 

@@ -1,4 +1,5 @@
-"""``mcep data runs RUN_DIR...``: where SAC collection runs stand, read from their own logs.
+"""``mcep data runs RUN_DIR...`` and ``mcep data policies``: where SAC collection runs stand and
+which behaviour policies the package carries, read from their own files.
 
 Every number comes from a run's ``progress.jsonl`` (one row per deterministic evaluation,
 written by ``mcep data collect``), so a status table in results/ is remade by a command, never
@@ -158,4 +159,86 @@ def runs_main(argv: list[str]) -> int:
     if args.plot:
         plot_runs(runs, Path(args.plot))
     sys.stdout.flush()
+    return 0
+
+
+@dataclass
+class PoliciesArgs:
+    """List the behaviour policies the package carries (or another folder of them): for each
+    env, the uniform-random reference return and the medium and expert SAC snapshots with
+    their training step and measured return. Prints a markdown table."""
+
+    dir: str | None = None
+    """Folder of <env-slug>/{random.json, medium.*, expert.*}; default: the committed ones."""
+    out: str | None = None
+    """Also write the table (with the command that made it) to this markdown file."""
+
+
+def policy_rows(folder: Path) -> list[dict[str, Any]]:
+    """One row per env folder and role (random, medium, expert), from the .json files."""
+    rows = []
+    for env_dir in sorted(p for p in folder.iterdir() if p.is_dir()):
+        for role in ("random", "medium", "expert"):
+            path = env_dir / f"{role}.json"
+            if not path.is_file():
+                continue
+            info = json.loads(path.read_text())
+            if role == "random":
+                ret, episodes, step = info["ref_min_score"], info.get("ref_episodes"), None
+            else:
+                ret, episodes = info.get("policy_return"), info.get("policy_return_episodes")
+                step = info.get("training_step")
+            rows.append(
+                {
+                    "env_id": info.get("env_id", env_dir.name),
+                    "role": role,
+                    "algorithm": info.get("algorithm"),
+                    "training_step": step,
+                    "return": ret,
+                    "episodes": episodes,
+                    "provisional": bool(info.get("provisional", False)),
+                    "weights_sha256": info.get("weights_sha256"),
+                }
+            )
+    return rows
+
+
+def policies_table(rows: list[dict[str, Any]]) -> str:
+    head = (
+        "| env | role | policy | SAC step | return (episodes) | weights sha256 |\n"
+        "|---|---|---|---:|---:|---|\n"
+    )
+    lines = []
+    for r in rows:
+        flag = " **provisional**" if r["provisional"] else ""
+        sha = (r["weights_sha256"] or "-")[:12]
+        step = "-" if r["training_step"] is None else str(r["training_step"])
+        lines.append(
+            f"| {r['env_id']} | {r['role']}{flag} | {r['algorithm']} | {step} | "
+            f"{_f(r['return'], 1)} ({r['episodes']}) | {sha} |"
+        )
+    note = (
+        "\nReturns: mean undiscounted return on the Gymnasium v5 env; random = uniform actions "
+        "(= ref_min_score), medium/expert = the deterministic policy (tanh of the mean); the "
+        "expert's is ref_max_score.\n"
+    )
+    return head + "\n".join(lines) + "\n" + note
+
+
+def policies_main(argv: list[str]) -> int:
+    args = tyro.cli(PoliciesArgs, args=argv, prog="mcep data policies")
+    if args.dir is None:
+        from mcep.collect.policies import ASSETS as folder
+    else:
+        folder = Path(args.dir)
+    if not Path(folder).is_dir():
+        raise UserError(f"{folder}: not a folder of behaviour policies")
+    table = policies_table(policy_rows(Path(folder)))
+    print(table, end="")
+    if args.out:
+        from mcep.checkpoint import atomic_write_bytes
+
+        command = "mcep data policies " + " ".join(shlex.quote(a) for a in argv)
+        text = f"# Behaviour policies\n\nMade by `{command.strip()}`.\n\n{table}"
+        atomic_write_bytes(Path(args.out), lambda f: f.write(text.encode()))
     return 0
