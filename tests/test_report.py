@@ -66,3 +66,39 @@ def test_report_cli_writes_table_and_plot(tmp_path, capsys):
     assert (tmp_path / "curves.png").stat().st_size > 1000
     assert main(["report", str(tmp_path / "missing")]) == 2
     assert "no such metrics file" in capsys.readouterr().err
+
+
+def _fake_run(root, name, algo, dataset, rows):
+    run = root / name
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"algo": algo, "dataset": dataset}))
+    (run / "run.json").write_text(json.dumps({"dataset": {"source": dataset}}))
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    return run
+
+
+def test_table_over_runs_datasets_by_policies(tmp_path, capsys):
+    mcep_run = _fake_run(tmp_path, "a", "td3bc-mcep", "data/hopper-medium-v5.hdf5", ROWS)
+    plain = [eval_row(20, 0, "target", 2.5, 20.0), eval_row(20, 1, "target", 2.5, 40.0)]
+    plain_run = _fake_run(tmp_path, "b", "td3bc", "data/hopper-expert-v5.hdf5", plain)
+    out = tmp_path / "t.md"
+    assert main(["table", str(mcep_run), str(plain_run), "--out", str(out)]) == 0
+    text = out.read_text()
+    # last step 20: target (30, 50) -> 40 +- 10; evaluation (80, 90) -> 85 +- 5
+    header = "| dataset | td3bc-mcep target (alpha=2.5) | td3bc-mcep eval (alpha=10) | td3bc |"
+    assert header in text
+    assert "| hopper-medium-v5 | 40.0 +- 10.0 | 85.0 +- 5.0 | - |" in text
+    assert "| hopper-expert-v5 | - | - | 30.0 +- 10.0 |" in text
+    assert "| average | 40.0 (1) | 85.0 (1) | 30.0 (1) |" in text
+    assert "2 seeds, 5 episodes per evaluation, reference scores: test refs" in text
+    assert f"mcep table {mcep_run} {plain_run} --out {out}" in text
+    # best: each seed's best over steps -> target (40, 60), evaluation (80, 90)
+    assert main(["table", str(mcep_run), "--which", "best"]) == 0
+    assert "| hopper-medium-v5 | 50.0 +- 10.0 | 85.0 +- 5.0 |" in capsys.readouterr().out
+
+
+def test_table_refuses_two_runs_of_one_cell(tmp_path, capsys):
+    a = _fake_run(tmp_path, "a", "td3bc-mcep", "data/x.hdf5", ROWS)
+    b = _fake_run(tmp_path, "b", "td3bc-mcep", "data/x.hdf5", ROWS)
+    assert main(["table", str(a), str(b)]) == 2
+    assert "a second run of" in capsys.readouterr().err

@@ -21,6 +21,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
     ("demo",): ("mcep.demo", "main", "make a small dataset, train TD3BC-MCEP, print scores"),
     ("bench",): ("mcep.bench", "main", "measure update throughput at the paper's sizes"),
     ("report",): ("mcep.report", "main", "score table over seeds and training curves of a run"),
+    ("table",): ("mcep.report", "table_main", "datasets x algorithms score table over runs"),
     ("maze",): ("mcep.experiments.maze", "main", "the paper's toy maze (Figure 3)"),
     ("data", "info"): ("mcep.data.cli", "info_main", "describe a D4RL file or Minari dataset"),
     ("data", "collect"): ("mcep.collect", "collect_main", "train SAC, keep checkpoints+buffer"),

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import tyro
@@ -169,4 +169,123 @@ def main(argv: list[str]) -> int:
         plot_curves(rows, out / "curves.png")
     print(text)
     print(f"wrote {out / 'summary.md'} and {out / 'curves.png'}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# comparison tables over several runs (the paper's Table 1 layout: datasets x algorithms)
+
+
+def _run_facts(run: Path) -> tuple[str, str, list[dict]]:
+    """(dataset label, algorithm name, score summary) of one run directory."""
+    import json
+
+    from mcep.errors import UserError
+
+    cfg_path, facts_path = run / "config.json", run / "run.json"
+    if not cfg_path.is_file() or not facts_path.is_file():
+        raise UserError(f"{run}: no config.json/run.json; expected a run directory of mcep train")
+    cfg, facts = json.loads(cfg_path.read_text()), json.loads(facts_path.read_text())
+    source = (facts.get("dataset") or {}).get("source") or cfg.get("dataset") or run.name
+    label = Path(str(source).rstrip("/")).name
+    for suffix in (".hdf5", ".h5"):
+        label = label.removesuffix(suffix)
+    return label, cfg.get("algo", "?"), score_summary(read_metrics(run / "metrics.jsonl"))
+
+
+def compare_runs(
+    runs: Sequence[Path], which: str = "last"
+) -> tuple[list[str], list[list[str]], str]:
+    """(header, rows, notes) of a datasets x policies table of ``which`` (last/best) scores.
+
+    A column is one algorithm's policy: ``td3bc`` for a plain run, ``td3bc-mcep target`` and
+    ``td3bc-mcep eval (alpha=10)`` for the slots of an MCEP run. The last row averages each
+    column over the datasets it has a value for (and says over how many).
+    """
+    from mcep.errors import UserError
+
+    if which not in ("last", "best"):
+        raise UserError(f"--which {which!r}: expected last or best")
+    cells: dict[tuple[str, str], tuple[float, float]] = {}
+    datasets: list[str] = []
+    columns: list[str] = []
+    notes: list[str] = []
+    metrics: set[str] = set()
+    for run in runs:
+        label, algo, summary = _run_facts(Path(run))
+        if not summary:
+            notes.append(f"- `{run}`: no evaluation yet (left out)")
+            continue
+        if label not in datasets:
+            datasets.append(label)
+        for s in summary:
+            if algo.endswith("-mcep"):
+                role = "target" if s["policy"] == "target" else "eval"
+                col = f"{algo} {role} ({s['strength_name']}={s['strength']:g})"
+            else:
+                col = algo
+            if col not in columns:
+                columns.append(col)
+            if (label, col) in cells:
+                raise UserError(f"{run}: a second run of {col} on {label}; give one run each")
+            cells[(label, col)] = s[which]
+            metrics.add(s["metric"])
+        s0 = summary[0]
+        notes.append(
+            f"- `{run}`: {algo} on {label} ({s0['env_id']}), step {s0['step']}, {s0['seeds']} "
+            f"seeds, {s0['episodes']} episodes per evaluation, reference scores: "
+            f"{s0['reference_scores'] or 'none (raw returns)'}"
+        )
+    if not cells:
+        raise UserError("no run has an evaluation yet")
+    rows = []
+    for d in datasets:
+        row = [d]
+        for c in columns:
+            m_se = cells.get((d, c))
+            row.append("-" if m_se is None else f"{m_se[0]:.1f} +- {m_se[1]:.1f}")
+        rows.append(row)
+    avg = ["average"]
+    for c in columns:
+        vals = [cells[(d, c)][0] for d in datasets if (d, c) in cells]
+        avg.append(f"{np.mean(vals):.1f} ({len(vals)})")
+    rows.append(avg)
+    what = "normalised score" if metrics == {"normalized_score"} else "score (see notes)"
+    if metrics == {"return_mean"}:
+        what = "return"
+    desc = "the last evaluation" if which == "last" else "each seed's best evaluation (optimistic)"
+    head = (
+        f"Cells: {what} of {desc}, mean +- standard error over seeds; *average*: the mean over "
+        "the datasets a column has (their count in brackets)."
+    )
+    return ["dataset", *columns], rows, head + "\n\nRuns:\n" + "\n".join(notes) + "\n"
+
+
+@dataclass
+class TableConfig:
+    """Compare several training runs in one datasets x algorithms table (as the paper's
+    Table 1): mean +- standard error over seeds of each policy's last (or best) score."""
+
+    runs: Annotated[tuple[str, ...], tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
+    """Run directories written by mcep train (one per dataset and algorithm)."""
+    which: Literal["last", "best"] = "last"
+    """last: each seed's final evaluation (what the paper reports); best: each seed's best."""
+    out: str | None = None
+    """Also write the table, its notes and the command that made it to this markdown file."""
+
+
+def table_main(argv: list[str]) -> int:
+    """``mcep table RUN...``: one comparison table over runs."""
+    import shlex
+
+    from mcep.checkpoint import atomic_write_bytes
+
+    cfg = tyro.cli(TableConfig, args=argv, prog="mcep table")
+    header, rows, notes = compare_runs([Path(r) for r in cfg.runs], cfg.which)
+    text = markdown_table(header, rows) + "\n\n" + notes
+    print(text, end="")
+    if cfg.out:
+        command = "mcep table " + " ".join(shlex.quote(a) for a in argv)
+        doc = f"# Scores\n\nMade by `{command}`.\n\n{text}"
+        atomic_write_bytes(Path(cfg.out), lambda f: f.write(doc.encode()))
     return 0
