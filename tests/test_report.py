@@ -24,6 +24,8 @@ def eval_row(step, seed, policy, strength, score):
         "reference_scores": "test refs",
         "episodes": 5,
         "env_id": "Hopper-v5",
+        "q_policy": score / 5,
+        "q_gap": score / 10,
     }
 
 

@@ -74,6 +74,32 @@ def test_train_then_evaluate_hopper(hopper_random, tmp_path, capsys):
         "step_000000400.npz",
     ]
 
+    # Q diagnostics: recompute seed 1's alpha=10 evaluation policy's Q gap at step 400 from
+    # the checkpoint, one slot at a time without vmap or jit.
+    import jax
+    import numpy as np
+
+    from mcep.data import load_dataset
+    from mcep.evaluate import load_latest
+    from mcep.train import q_probe_rows
+
+    _, _, agent, states, obs_mean, obs_std, step = load_latest(out)
+    assert step == 400
+    ds = load_dataset(str(hopper_random))
+    idx = q_probe_rows(len(ds))
+    assert idx.size == min(2048, len(ds)) and idx[0] == 0 and idx[-1] == len(ds) - 1
+    obs = ((ds.observations[idx] - obs_mean) / obs_std).astype(np.float32)
+    act = ds.actions[idx].astype(np.float32)
+    seed1 = jax.tree.map(lambda x: x[1], states)
+    critic = agent.base.critic_params(seed1.base)
+    actor = jax.tree.map(lambda x: x[1], seed1.eval_actors)  # second strength: alpha 10
+    q_pi = np.asarray(agent.base.q_value(critic, obs, agent.base.act(actor, obs, None)))
+    q_data = np.asarray(agent.base.q_value(critic, obs, act))
+    (row,) = [r for r in eval_rows if r["step"] == 400 and r["seed"] == 1 and r["strength"] == 10.0]
+    assert row["q_policy"] == pytest.approx(q_pi.mean(), rel=1e-4, abs=1e-5)
+    assert row["q_gap"] == pytest.approx((q_pi - q_data).mean(), rel=1e-4, abs=1e-5)
+    assert all(isinstance(r["q_gap"], float) for r in eval_rows)
+
     code, table, err = run_cli(["evaluate", str(out), "--episodes", "2"], capsys)
     assert code == 0, err
     assert "target" in table and "evaluation" in table and "D4RL v2" in table

@@ -127,20 +127,27 @@ def plot_curves(rows: list[dict], path) -> None:
         if evals and evals[0].get("normalized_score") is not None
         else "return_mean"
     )
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for role, strength in sorted({(r["policy"], r["strength"]) for r in evals}):
-        mine = [r for r in evals if r["policy"] == role and r["strength"] == strength]
-        steps = sorted({r["step"] for r in mine})
-        stats = [mean_stderr([r[key] for r in mine if r["step"] == s]) for s in steps]
-        m = np.array([x[0] for x in stats])
-        se = np.array([x[1] for x in stats])
-        label = f"{role} ({mine[0].get('strength_name', 'strength')}={strength:g})"
-        ax.plot(steps, m, marker="o", label=label, ls="-" if role == "evaluation" else "--")
-        ax.fill_between(steps, m - se, m + se, alpha=0.2)
-    ax.set_xlabel("updates")
-    ax.set_ylabel("normalised score" if key == "normalized_score" else "return")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    has_gap = any(r.get("q_gap") is not None for r in evals)
+    fig, axes = plt.subplots(1, 2 if has_gap else 1, figsize=(11 if has_gap else 6, 4))
+    axes = np.atleast_1d(axes)
+    panels = [(axes[0], key)] + ([(axes[1], "q_gap")] if has_gap else [])
+    for ax, metric in panels:
+        for role, strength in sorted({(r["policy"], r["strength"]) for r in evals}):
+            mine = [r for r in evals if r["policy"] == role and r["strength"] == strength]
+            steps = sorted({r["step"] for r in mine})
+            stats = [mean_stderr([r[metric] for r in mine if r["step"] == s]) for s in steps]
+            m = np.array([x[0] for x in stats])
+            se = np.array([x[1] for x in stats])
+            label = f"{role} ({mine[0].get('strength_name', 'strength')}={strength:g})"
+            ax.plot(steps, m, marker="o", label=label, ls="-" if role == "evaluation" else "--")
+            ax.fill_between(steps, m - se, m + se, alpha=0.2)
+        ax.set_xlabel("updates")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("normalised score" if key == "normalized_score" else "return")
+    axes[0].legend(fontsize=8)
+    if has_gap:
+        axes[1].set_ylabel("Q(s, pi(s)) - Q(s, a_data)")
+        axes[1].set_title("critic's Q gap on 2048 dataset states", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

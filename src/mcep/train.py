@@ -261,6 +261,50 @@ def make_policy_fn(agent, obs_mean, obs_std):
     return jax.jit(act_all)
 
 
+Q_PROBE_ROWS = 2048  # dataset states behind the Q diagnostics of every evaluation
+Q_PROBE_STREAM = 0x0A9  # fold-in constant: the probe's key never touches the returns' key
+
+
+def q_probe_rows(n: int, size: int = Q_PROBE_ROWS) -> np.ndarray:
+    """Fixed, evenly spaced dataset rows (the same at every evaluation and on resume)."""
+    return np.unique(np.linspace(0, n - 1, min(size, n)).astype(np.int64))
+
+
+def make_q_probe_fn(agent):
+    """jit(f)(states (S, ...), obs (B, obs_dim), actions (B, A), key) -> (q_pi, q_gap), both
+    (S, P): per seed and policy slot, the mean over the probe states of the critic's
+    pessimistic value Q(s, pi(s)) and of Q(s, pi(s)) - Q(s, a_data) (the paper's Q difference
+    between policy and data actions, appendix "Estimated Q values"). None without a critic.
+
+    ``obs`` are already standardised like the training data; values are in the (possibly
+    scaled) reward units the critic was trained on.
+    """
+    import jax
+
+    base = agent.base
+    if base.q_value is None or base.critic_params is None:
+        return None
+
+    def one_seed(state, obs, actions, key):
+        critic = base.critic_params(state.base)
+        deploy = agent.deploy_params(state)  # leading slot axis
+        q_data = base.q_value(critic, obs, actions)
+        n_slots = jax.tree.leaves(deploy)[0].shape[0]
+
+        def slot(params, k):
+            return base.q_value(critic, obs, base.act(params, obs, k))
+
+        q_pi = jax.vmap(slot)(deploy, jax.random.split(key, n_slots))  # (P, B)
+        return q_pi.mean(axis=-1), (q_pi - q_data[None]).mean(axis=-1)
+
+    def probe(states, obs, actions, key):
+        n_seeds = jax.tree.leaves(states)[0].shape[0]
+        keys = jax.random.split(key, n_seeds)
+        return jax.vmap(one_seed, in_axes=(0, None, None, 0))(states, obs, actions, keys)
+
+    return jax.jit(probe)
+
+
 def evaluate_states(agent, states, policy_fn, env_id, episodes, seed, key, deploy=None):
     """Returns (S, 1+K, E) of every seed's every policy, all episodes stepped together.
 
@@ -350,6 +394,7 @@ class Run:
         self.eval_keys = [jax.random.fold_in(k, 2) for k in roots]
         self.out = Path(cfg.out)
         self.ckpt_dir = self.out / "checkpoints"
+        self.q_probe = None  # set by train(): make_q_probe_fn(agent)
 
     def initial_states(self):
         import jax
@@ -528,6 +573,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
     unit = math.gcd(cfg.log_every, cfg.eval_every)
     chunk_fn = make_chunk_fn(agent, cfg.batch_size, unit)
     policy_fn = make_policy_fn(agent, run.prepared.obs_mean, run.prepared.obs_std)
+    run.q_probe = make_q_probe_fn(agent)
     ref_label = run.ref.source if run.ref is not None else None
     show = cfg.progress if progress is None else progress
 
@@ -578,6 +624,15 @@ def evaluation_rows(run: Run, states, policy_fn, step: int, normalized_score, re
     returns = evaluate_states(
         agent, states, policy_fn, run.env_id, run.cfg.eval_episodes, seed=10_000, key=key
     )
+    q_pi = q_gap = None
+    probe = run.q_probe
+    if probe is not None:
+        obs, actions = run.prepared.arrays[0], run.prepared.arrays[1]
+        idx = q_probe_rows(len(obs))
+        q_pi, q_gap = (
+            np.asarray(x)
+            for x in probe(states, obs[idx], actions[idx], jax.random.fold_in(key, Q_PROBE_STREAM))
+        )
     rows = []
     for i, seed in enumerate(run.seeds):
         for j, slot in enumerate(agent.slots):
@@ -596,6 +651,10 @@ def evaluation_rows(run: Run, states, policy_fn, step: int, normalized_score, re
                     "reference_scores": ref_label,
                     "episodes": int(r.shape[0]),
                     "env_id": run.env_id,
+                    # the critic's value of this policy's actions on Q_PROBE_ROWS dataset
+                    # states, and its gap to the data actions' value (training reward units)
+                    "q_policy": None if q_pi is None else float(q_pi[i, j]),
+                    "q_gap": None if q_gap is None else float(q_gap[i, j]),
                 }
             )
     return rows
