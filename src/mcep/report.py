@@ -35,6 +35,17 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> s
     return "\n".join(out)
 
 
+def write_made_by(path: str | Path, title: str, command: str, argv: Sequence[str], body: str):
+    """Write ``body`` under ``# title`` with the exact command that made it, atomically."""
+    import shlex
+
+    from mcep.checkpoint import atomic_write_bytes
+
+    made_by = " ".join([command, *(shlex.quote(a) for a in argv)])
+    text = f"# {title}\n\nMade by `{made_by}`.\n\n{body}"
+    atomic_write_bytes(Path(path), lambda f: f.write(text.encode()))
+
+
 # ----------------------------------------------------------------------------------------------
 # run reports: score tables over seeds and training curves, from metrics.jsonl
 
@@ -283,16 +294,10 @@ class TableConfig:
 
 def table_main(argv: list[str]) -> int:
     """``mcep table RUN...``: one comparison table over runs."""
-    import shlex
-
-    from mcep.checkpoint import atomic_write_bytes
-
     cfg = tyro.cli(TableConfig, args=argv, prog="mcep table")
     header, rows, notes = compare_runs([Path(r) for r in cfg.runs], cfg.which)
     text = markdown_table(header, rows) + "\n\n" + notes
     print(text, end="")
     if cfg.out:
-        command = "mcep table " + " ".join(shlex.quote(a) for a in argv)
-        doc = f"# Scores\n\nMade by `{command}`.\n\n{text}"
-        atomic_write_bytes(Path(cfg.out), lambda f: f.write(doc.encode()))
+        write_made_by(cfg.out, "Scores", "mcep table", argv, text)
     return 0

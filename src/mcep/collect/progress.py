@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import io
 import json
-import shlex
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -151,14 +149,11 @@ def runs_main(argv: list[str]) -> int:
     table = markdown_table(summaries, args.medium_fraction)
     print(table, end="")
     if args.out:
-        from mcep.checkpoint import atomic_write_bytes
+        from mcep.report import write_made_by
 
-        command = "mcep data runs " + " ".join(shlex.quote(a) for a in argv)
-        text = f"# SAC collection runs\n\nMade by `{command}`.\n\n{table}"
-        atomic_write_bytes(Path(args.out), lambda f: f.write(text.encode()))
+        write_made_by(args.out, "SAC collection runs", "mcep data runs", argv, table)
     if args.plot:
         plot_runs(runs, Path(args.plot))
-    sys.stdout.flush()
     return 0
 
 
@@ -236,9 +231,7 @@ def policies_main(argv: list[str]) -> int:
     table = policies_table(policy_rows(Path(folder)))
     print(table, end="")
     if args.out:
-        from mcep.checkpoint import atomic_write_bytes
+        from mcep.report import write_made_by
 
-        command = "mcep data policies " + " ".join(shlex.quote(a) for a in argv)
-        text = f"# Behaviour policies\n\nMade by `{command.strip()}`.\n\n{table}"
-        atomic_write_bytes(Path(args.out), lambda f: f.write(text.encode()))
+        write_made_by(args.out, "Behaviour policies", "mcep data policies", argv, table)
     return 0
