@@ -1,0 +1,488 @@
+"""``mcep choose``: pick a run's evaluation strength offline, by fitted Q evaluation (FQE).
+
+One MCEP run trains many evaluation strengths against one critic, but only one policy is
+deployed. Rolling every candidate out in the environment is *online* selection, which the
+offline setting is supposed to do without. ``mcep choose`` ranks every policy of a run's latest
+checkpoint with the dataset alone:
+
+- **FQE** (fitted Q evaluation, Le et al. 2019; used for offline hyper-parameter selection by
+  Paine et al. 2020). For each policy pi a fresh critic Q_pi is regressed on
+  ``r + discount * (1 - done) * Q_pi'(s', pi(s'))`` over the dataset's transitions, with
+  Q_pi' a Polyak-averaged copy: plain policy evaluation of pi, with no max, no ensemble
+  minimum and no constraint. pi's estimated value is the mean of Q_pi(s0, pi(s0)) over the
+  dataset's episode-start states s0: its expected *discounted* return, in the environment's
+  reward units.
+- All policies (every seed, every slot) are evaluated together under ``vmap`` and see the same
+  minibatches, so their differences are not blurred by different data noise.
+
+Why not the run's own critic: it was trained to evaluate the target policy, and milder
+evaluation policies move to actions where it is least trustworthy, so Q(s, pi(s)) tends to
+rise with mildness whatever the true value (the paper's Q-gap diagnostics). Its values are
+printed next to FQE's for comparison. FQE can extrapolate at unseen actions too: it is an
+estimate, and the command prints the online score of each policy, where the run's own
+evaluations have one, so the choice can be checked where checking is possible.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, NamedTuple
+
+import numpy as np
+import tyro
+
+from mcep.errors import UserError
+
+
+@dataclass
+class FQEConfig:
+    """Hyper-parameters of the FQE critics (one per evaluated policy)."""
+
+    steps: int = 50_000
+    """Gradient updates of every FQE critic."""
+    batch_size: int = 256
+    """Transitions per update (the same minibatch for every policy)."""
+    lr: float = 3e-4
+    """Adam learning rate of the FQE critics."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes of an FQE critic."""
+    tau: float = 0.005
+    """Polyak rate of the FQE target critics."""
+    discount: float | None = None
+    """Discount of the evaluated return (default: the run's own discount)."""
+
+
+class FQEState(NamedTuple):
+    critic: Any
+    target: Any
+    opt: Any
+
+
+def episode_start_rows(
+    observations: np.ndarray, next_observations: np.ndarray, dones
+) -> np.ndarray:
+    """Rows that begin an episode: row 0 and every row whose observation is not the previous
+    row's next observation, or that follows a terminal (the D4RL layout stores episodes one
+    after another, so a time-limit cut shows as such a break)."""
+    n = observations.shape[0]
+    if n == 0:
+        return np.zeros(0, np.int64)
+    same = np.all(observations[1:] == next_observations[:-1], axis=1)
+    cont = same & (np.asarray(dones[:-1]) == 0)
+    return np.concatenate([[0], 1 + np.flatnonzero(~cont)]).astype(np.int64)
+
+
+def make_fqe(act, obs_dim: int, act_dim: int, cfg: FQEConfig, discount: float):
+    """(init(key) -> FQEState, update(state, policy, batch, key) -> (state, loss),
+    value(state, policy, obs, key) -> Q(obs, pi(obs))) for policy-evaluation critics.
+
+    ``act(policy_params, obs, key) -> actions`` is the deployed policy being evaluated.
+    """
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from mcep.algos.base import soft_update
+    from mcep.nets import Critic
+
+    net = Critic(tuple(cfg.hidden))
+    opt = optax.adam(cfg.lr)
+
+    def init(key):
+        params = net.init(key, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)))
+        return FQEState(params, params, opt.init(params))
+
+    def update(state: FQEState, policy, batch, key):
+        next_a = act(policy, batch.next_observations, key)
+        next_q = net.apply(state.target, batch.next_observations, next_a)
+        target = jax.lax.stop_gradient(batch.rewards + discount * (1.0 - batch.dones) * next_q)
+
+        def loss_fn(params):
+            q = net.apply(params, batch.observations, batch.actions)
+            return jnp.mean((q - target) ** 2)
+
+        loss, grads = jax.value_and_grad(loss_fn)(state.critic)
+        updates, opt_state = opt.update(grads, state.opt, state.critic)
+        critic = optax.apply_updates(state.critic, updates)
+        return FQEState(critic, soft_update(state.target, critic, cfg.tau), opt_state), loss
+
+    def value(state: FQEState, policy, obs, key):
+        return net.apply(state.critic, obs, act(policy, obs, key))
+
+    return init, update, value
+
+
+CHUNK = 1000  # updates per compiled scan
+
+
+def fit_fqe(
+    act,
+    policies,
+    data: tuple[np.ndarray, ...],
+    cfg: FQEConfig,
+    discount: float,
+    key,
+    progress: bool = False,
+    desc: str = "FQE",
+    trace_obs: np.ndarray | None = None,
+):
+    """FQE critics for M policies at once (``policies``: a pytree with leading axis M).
+
+    ``data``: (observations, actions, rewards, next_observations, dones) in the units the
+    policies act on. Returns (FQE states with leading axis M, value function, losses (chunks, M):
+    the mean TD loss of every chunk, trace (chunks, M): with ``trace_obs``, every policy's mean
+    value over those observations after every chunk, else None).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from mcep.algos.base import Batch
+
+    if cfg.steps <= 0 or cfg.batch_size <= 0:
+        raise UserError(
+            f"FQE needs positive --steps and --batch-size, got {cfg.steps}, {cfg.batch_size}"
+        )
+    obs_dim, act_dim = data[0].shape[1], data[1].shape[1]
+    init, update, value = make_fqe(act, obs_dim, act_dim, cfg, discount)
+    m = jax.tree.leaves(policies)[0].shape[0]
+    k_init, k_run = jax.random.split(key)
+    # Every policy's critic starts from the same weights (common random numbers: with the same
+    # minibatches too, differences between policies are not blurred by initialisation noise).
+    first = init(k_init)
+    states = jax.tree.map(lambda x: jnp.broadcast_to(x, (m, *x.shape)), first)
+    arrays = tuple(jnp.asarray(x) for x in data)
+    length = min(CHUNK, cfg.steps)
+
+    def body(carry, step):
+        states, arrays, end = carry
+        k_idx, k_act = jax.random.split(jax.random.fold_in(k_run, step))
+        idx = jax.random.randint(k_idx, (cfg.batch_size,), 0, arrays[0].shape[0])
+        batch = Batch(*(x[idx] for x in arrays))
+        keys = jax.random.split(k_act, m)
+
+        def run(states):
+            return jax.vmap(update, in_axes=(0, 0, None, 0))(states, policies, batch, keys)
+
+        def skip(states):
+            return states, jnp.zeros((m,), jnp.float32)
+
+        states, loss = jax.lax.cond(step < end, run, skip, states)
+        return (states, arrays, end), loss
+
+    @jax.jit
+    def chunk(states, arrays, start, end):
+        steps = start + jnp.arange(length, dtype=jnp.int32)
+        (states, *_), losses = jax.lax.scan(body, (states, arrays, end), steps)
+        return states, losses
+
+    from tqdm import tqdm
+
+    losses, trace = [], []
+    bar = tqdm(total=cfg.steps, desc=desc, unit="update", disable=not progress, mininterval=1.0)
+    for start in range(0, cfg.steps, length):
+        end = min(start + length, cfg.steps)
+        states, chunk_losses = chunk(states, arrays, jnp.int32(start), jnp.int32(end))
+        losses.append(np.asarray(chunk_losses[: end - start]).mean(axis=0))
+        if trace_obs is not None:
+            trace.append(policy_values(value, states, policies, trace_obs, k_run))
+        bar.update(end - start)
+        bar.set_postfix(td_loss=f"{float(losses[-1].mean()):.3g}")
+    bar.close()
+    return states, value, np.stack(losses), (np.stack(trace) if trace else None)
+
+
+@functools.lru_cache(maxsize=8)
+def _batched_value(value):
+    import jax
+
+    return jax.jit(jax.vmap(value, in_axes=(0, 0, None, 0)))
+
+
+def policy_values(value, states, policies, obs: np.ndarray, key, block: int = 4096) -> np.ndarray:
+    """(M,) mean over ``obs`` of every policy's FQE value Q_pi(s, pi(s))."""
+    import jax
+    import jax.numpy as jnp
+
+    fn = _batched_value(value)
+    m = jax.tree.leaves(policies)[0].shape[0]
+    total = np.zeros(m, np.float64)
+    for i, lo in enumerate(range(0, obs.shape[0], block)):
+        part = jnp.asarray(obs[lo : lo + block])
+        keys = jax.random.split(jax.random.fold_in(key, i), m)
+        total += np.asarray(fn(states, policies, part, keys), np.float64).sum(axis=1)
+    return total / obs.shape[0]
+
+
+def rank_correlation(a, b) -> float | None:
+    """Spearman's rank correlation of two sequences (average ranks for ties); None if < 3."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.size < 3:
+        return None
+
+    def ranks(x):
+        order = np.argsort(x, kind="stable")
+        r = np.empty(x.size)
+        r[order] = np.arange(x.size)
+        for v in np.unique(x):  # ties share their mean rank
+            r[x == v] = r[x == v].mean()
+        return r
+
+    ra, rb = ranks(a), ranks(b)
+    if ra.std() == 0 or rb.std() == 0:
+        return None
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+# ----------------------------------------------------------------------------------------------
+# the command
+
+
+@dataclass
+class ChooseConfig:
+    """Choose a run's evaluation strength offline: fitted Q evaluation (FQE) of every policy of
+    its latest checkpoint on the run's own dataset, no environment steps."""
+
+    run: Annotated[str, tyro.conf.Positional]
+    """Run directory written by ``mcep train``."""
+    fqe: FQEConfig = field(default_factory=FQEConfig)
+    """FQE hyper-parameters."""
+    seed: int = 0
+    """Seed of the FQE critics and their minibatches."""
+    out: str | None = None
+    """Also write the result as JSON to this file (default: RUN/choose.json)."""
+    json: bool = False
+    """Print the result as one JSON object instead of a table."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+def _online_scores(run_dir: Path, step: int) -> dict[tuple[int, str, float], dict]:
+    """The run's own evaluation rows at ``step``, keyed by (seed, role, strength)."""
+    path = run_dir / "metrics.jsonl"
+    found: dict[tuple[int, str, float], dict] = {}
+    if not path.is_file():
+        return found
+    for line in path.read_text().splitlines():
+        row = json.loads(line)
+        if row.get("step") == step and "return_mean" in row:
+            found[(row["seed"], row["policy"], float(row["strength"]))] = row
+    return found
+
+
+def choose(args: ChooseConfig) -> dict:
+    """Run FQE for every policy of ``args.run`` and return the result record."""
+    import jax
+
+    from mcep.data import load_dataset
+    from mcep.evaluate import load_latest
+    from mcep.report import mean_stderr
+
+    run_dir = Path(args.run)
+    cfg, facts, agent, states, obs_mean, obs_std, step = load_latest(run_dir)
+    if not cfg.dataset:
+        raise UserError(f"{run_dir}/config.json names no dataset to evaluate on")
+    dataset = load_dataset(cfg.dataset)
+    if (dataset.obs_dim, dataset.act_dim) != (facts["obs_dim"], facts["act_dim"]):
+        raise UserError(
+            f"{cfg.dataset}: observations/actions are {dataset.obs_dim}/{dataset.act_dim}-"
+            f"dimensional but the run was trained on {facts['obs_dim']}/{facts['act_dim']}"
+        )
+    discount = args.fqe.discount
+    if discount is None:
+        discount = float(getattr(agent.base.config, "discount", 0.99))
+    if not 0.0 <= discount < 1.0:
+        raise UserError(f"--fqe.discount must be in [0, 1), got {discount}")
+
+    # The policies act on standardised observations (the checkpoint's statistics); rewards
+    # stay in environment units, so values are comparable across runs.
+    mean, std = np.asarray(obs_mean), np.asarray(obs_std)
+    obs = ((dataset.observations - mean) / std).astype(np.float32)
+    next_obs = ((dataset.next_observations - mean) / std).astype(np.float32)
+    data = (
+        obs,
+        dataset.actions.astype(np.float32),
+        dataset.rewards.astype(np.float32),
+        next_obs,
+        dataset.dones.astype(np.float32),
+    )
+    starts = episode_start_rows(dataset.observations, dataset.next_observations, dataset.dones)
+
+    slots = agent.slots
+    n_seeds, n_slots = len(cfg.seed_list), len(slots)
+    deploy = jax.vmap(agent.deploy_params)(states)  # (S, P, ...)
+    flat = jax.tree.map(lambda x: x.reshape((n_seeds * n_slots, *x.shape[2:])), deploy)
+    key = jax.random.PRNGKey(args.seed)
+    fqe_states, value, losses, trace = fit_fqe(
+        agent.base.act,
+        flat,
+        data,
+        args.fqe,
+        discount,
+        jax.random.fold_in(key, 0),
+        progress=args.progress,
+        desc=f"FQE of {n_seeds * n_slots} policies",
+        trace_obs=obs[starts],
+    )
+    v_start = policy_values(value, fqe_states, flat, obs[starts], jax.random.fold_in(key, 1))
+    v_start = v_start.reshape(n_seeds, n_slots)
+
+    critic_start = None
+    if agent.base.q_value is not None and agent.base.critic_params is not None:
+        scale = float(facts.get("reward_scale") or 1.0)
+
+        def own(state, start_obs, k):
+            critic = agent.base.critic_params(state.base)
+            params = agent.deploy_params(state)
+            keys = jax.random.split(k, n_slots)
+            q = jax.vmap(
+                lambda p, kk: agent.base.q_value(
+                    critic, start_obs, agent.base.act(p, start_obs, kk)
+                )
+            )
+            return q(params, keys).mean(axis=-1)
+
+        keys = jax.random.split(jax.random.fold_in(key, 2), n_seeds)
+        q_own = jax.jit(jax.vmap(own, in_axes=(0, None, 0)))(states, obs[starts], keys)
+        critic_start = np.asarray(q_own, np.float64) / scale
+
+    online = _online_scores(run_dir, step)
+    ref = facts.get("reference_scores")
+    policies = []
+    for j, slot in enumerate(slots):
+        fqe_mean, fqe_se = mean_stderr(v_start[:, j])
+        rows = [online.get((s, slot.role, slot.strength)) for s in cfg.seed_list]
+        if all(r is not None for r in rows):
+            key_name = "normalized_score" if ref else "return_mean"
+            score = mean_stderr([r[key_name] for r in rows])
+            episodes = rows[0].get("episodes")
+        else:
+            score, episodes = None, None
+        policies.append(
+            {
+                "policy": slot.role,
+                "strength": slot.strength,
+                "fqe_value": fqe_mean,
+                "fqe_value_stderr": fqe_se,
+                "fqe_value_per_seed": [float(v) for v in v_start[:, j]],
+                "critic_value": None if critic_start is None else float(critic_start[:, j].mean()),
+                "online_score": None if score is None else score[0],
+                "online_score_stderr": None if score is None else score[1],
+                "online_episodes": episodes,
+            }
+        )
+    best = int(np.argmax([p["fqe_value"] for p in policies]))
+    with_online = [p for p in policies if p["online_score"] is not None]
+    corr = (
+        rank_correlation(
+            [p["fqe_value"] for p in with_online], [p["online_score"] for p in with_online]
+        )
+        if len(with_online) == len(policies)
+        else None
+    )
+    online_best = (
+        int(np.argmax([p["online_score"] for p in policies]))
+        if len(with_online) == len(policies)
+        else None
+    )
+    return {
+        "run": str(run_dir),
+        "algo": cfg.algo,
+        "env_id": facts["env_id"],
+        "dataset": cfg.dataset,
+        "checkpoint_step": step,
+        "seeds": list(cfg.seed_list),
+        "strength_name": agent.base.strength_name,
+        "criterion": "FQE value at the dataset's episode-start states (mean over seeds)",
+        "discount": discount,
+        "start_states": int(starts.size),
+        "fqe": asdict(args.fqe) | {"discount": discount},
+        "fqe_seed": args.seed,
+        "fqe_final_td_loss": [float(x) for x in losses[-1]],
+        "online_score_kind": None
+        if not with_online
+        else ("normalized_score" if ref else "return_mean"),
+        "reference_scores": ref["source"] if ref else None,
+        "policies": policies,
+        "chosen": {"policy": policies[best]["policy"], "strength": policies[best]["strength"]},
+        "online_best": None
+        if online_best is None
+        else {
+            "policy": policies[online_best]["policy"],
+            "strength": policies[online_best]["strength"],
+        },
+        "rank_correlation_fqe_vs_online": corr,
+    }
+
+
+def format_choice(result: dict) -> str:
+    from mcep.report import format_table
+
+    name = result["strength_name"]
+    rows = []
+    for p in result["policies"]:
+        chosen = (
+            p["policy"] == result["chosen"]["policy"]
+            and p["strength"] == result["chosen"]["strength"]
+        )
+        online = (
+            "-"
+            if p["online_score"] is None
+            else f"{p['online_score']:.1f} +- {p['online_score_stderr']:.1f}"
+        )
+        rows.append(
+            [
+                p["policy"],
+                f"{p['strength']:g}",
+                f"{p['fqe_value']:.1f} +- {p['fqe_value_stderr']:.1f}",
+                "-" if p["critic_value"] is None else f"{p['critic_value']:.1f}",
+                online,
+                "<- chosen" if chosen else "",
+            ]
+        )
+    n = len(result["seeds"])
+    kind = {"normalized_score": "normalized score", "return_mean": "return"}.get(
+        result["online_score_kind"] or "", "online"
+    )
+    lines = [
+        f"{result['run']} ({result['algo']}), checkpoint at step {result['checkpoint_step']}, "
+        f"{result['env_id']}, {n} seed{'s' if n > 1 else ''}",
+        f"FQE: {result['fqe']['steps']} updates per policy, discount {result['discount']:g}, "
+        f"values = mean discounted return from {result['start_states']} episode-start states "
+        "(environment reward units; mean +- standard error over seeds)",
+        format_table(
+            ["policy", name, "FQE value", "run critic Q", f"online {kind} (not used)", ""], rows
+        ),
+    ]
+    c = result["chosen"]
+    lines.append(f"chosen offline: {c['policy']} {name}={c['strength']:g} (highest FQE value)")
+    if result["online_best"] is not None:
+        o, corr = result["online_best"], result["rank_correlation_fqe_vs_online"]
+        lines.append(
+            f"best online at this step: {o['policy']} {name}={o['strength']:g}; rank correlation "
+            f"FQE vs online: {'-' if corr is None else format(corr, '.2f')}"
+        )
+        if result["reference_scores"]:
+            lines.append(f"online scores normalized with {result['reference_scores']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    from mcep.checkpoint import atomic_write_bytes
+
+    args = tyro.cli(ChooseConfig, args=argv, prog="mcep choose")
+    if not math.isfinite(args.fqe.lr) or args.fqe.lr <= 0:
+        raise UserError(f"--fqe.lr must be positive, got {args.fqe.lr}")
+    result = choose(args)
+    out = Path(args.out) if args.out else Path(args.run) / "choose.json"
+    text = json.dumps(result, indent=1) + "\n"
+    atomic_write_bytes(out, lambda f: f.write(text.encode()))
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(format_choice(result))
+        print(f"written to {out}")
+    return 0
