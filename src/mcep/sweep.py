@@ -1,0 +1,385 @@
+"""``mcep sweep``: a grid of training runs from one TOML file, split across machines.
+
+A sweep file fixes some ``mcep train`` settings and lists values for others; every combination
+of the listed values is one *job*, one run directory under ``out``::
+
+    out = "runs/sweeps/td3bc-alpha"   # job directories go here
+
+    [train]                           # every job: any `mcep train` field (nested: [train.td3bc])
+    algo = "td3bc-mcep"
+    steps = 1_000_000
+    seeds = [0, 1, 2, 3, 4]           # seeds stay one vectorised job
+    alpha_eval = [5, 10, 20, 50, 100] # and so does the evaluation-strength stack
+
+    [grid]                            # one job per combination, in this order
+    dataset = ["data/hopper-medium-v5.hdf5", "data/walker2d-medium-v5.hdf5"]
+    alpha_target = [2.5, 10]
+
+Jobs are numbered in a fixed order, so ``--shard K/N`` gives machine K of N the jobs
+``K-1, K-1+N, ...`` with no coordination: copy the file to every machine, run one shard on
+each, then bring the job directories together and ``--report``. A job that is done is
+skipped; one that was interrupted continues from its checkpoint, exactly (``mcep train
+--resume``); one whose file asks for more steps is extended. On a shared file system a lock
+file keeps two processes off the same job. ``--commands`` prints each job as an
+``mcep train`` command instead, for a scheduler of your own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import re
+import shlex
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, get_type_hints
+
+import tyro
+
+from mcep.errors import UserError
+
+
+@dataclass
+class SweepConfig:
+    """Run (a shard of) a grid of training runs described by a TOML sweep file."""
+
+    spec: Annotated[str, tyro.conf.Positional]
+    """The sweep file (TOML): out, [train] fixed settings, [grid] lists of values."""
+    shard: str = "1/1"
+    """K/N: run only the jobs of shard K of N (jobs K-1, K-1+N, ...), e.g. 2/4 on the second
+    of four machines."""
+    list: bool = False
+    """List every job with its shard and status (pending, at step X, done) and run nothing."""
+    commands: bool = False
+    """Print the `mcep train` command of each job of this shard and run nothing."""
+    report: bool = False
+    """Print a table of every job's last evaluation (mean +- standard error over seeds) and
+    run nothing."""
+    out: str | None = None
+    """With --report: also write the table and the command that made it to this markdown
+    file."""
+    progress: bool = True
+    """Show progress bars while training."""
+
+
+@dataclass(frozen=True)
+class Job:
+    index: int
+    name: str  # directory name under the sweep's out
+    values: dict[str, Any]  # this job's grid values
+    config: Any  # TrainConfig
+
+
+# ----------------------------------------------------------------------------------------------
+# the sweep file
+
+
+def _check_fields(cls: type, table: dict, where: str) -> None:
+    """Refuse keys that ``cls`` (a config dataclass) does not have, naming the closest."""
+    import difflib
+
+    hints = get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    for key, value in table.items():
+        if key not in names:
+            close = difflib.get_close_matches(key, names, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise UserError(f"{where}: {key!r} is not an mcep train setting{hint}")
+        if dataclasses.is_dataclass(hints[key]):
+            if not isinstance(value, dict):
+                raise UserError(f"{where}: {key!r} must be a table ([{where}.{key}])")
+            _check_fields(hints[key], value, f"{where}.{key}")
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _set_dotted(d: dict, key: str, value: Any) -> dict:
+    head, _, rest = key.partition(".")
+    if not rest:
+        return {**d, head: value}
+    return {**d, head: _set_dotted(d.get(head, {}), rest, value)}
+
+
+def _label(value: Any) -> str:
+    if isinstance(value, str):
+        text = Path(value.rstrip("/")).name
+        for suffix in (".hdf5", ".h5"):
+            text = text.removesuffix(suffix)
+    elif isinstance(value, (list, tuple)):
+        text = "-".join(_label(v) for v in value)
+    else:
+        text = format(value, "g") if isinstance(value, float) else str(value)
+    return re.sub(r"[^A-Za-z0-9._+-]", "_", text)
+
+
+def load_sweep(path: str | Path) -> tuple[Path, list[Job]]:
+    """(out directory, jobs) of a sweep file, every job's config checked."""
+    import tomllib
+
+    from mcep.train import TrainConfig, config_from_json, config_to_json
+
+    path = Path(path)
+    try:
+        spec = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such sweep file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise UserError(f"{path}: not valid TOML ({err})") from None
+    unknown = set(spec) - {"out", "train", "grid"}
+    if unknown:
+        raise UserError(
+            f"{path}: unknown top-level key(s) {sorted(unknown)}; expected out, [train], [grid]"
+        )
+    if not isinstance(spec.get("out"), str) or not spec["out"]:
+        raise UserError(f"{path}: 'out' (the directory for the job directories) is required")
+    out = Path(spec["out"])
+    fixed = spec.get("train", {})
+    grid = spec.get("grid", {})
+    if not isinstance(fixed, dict) or not isinstance(grid, dict):
+        raise UserError(f"{path}: [train] and [grid] must be tables")
+    _check_fields(TrainConfig, fixed, f"{path} [train]")
+    if "out" in fixed or "out" in grid:
+        raise UserError(f"{path}: a job's 'out' is set by the sweep (out/<job name>)")
+    for key, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise UserError(f"{path} [grid]: {key!r} must be a non-empty list of values")
+        _check_fields(TrainConfig, _set_dotted({}, key, None), f"{path} [grid]")
+        if len({json.dumps(v) for v in values}) != len(values):
+            raise UserError(f"{path} [grid]: {key!r} lists a value twice")
+
+    defaults = config_to_json(TrainConfig())
+    jobs, names = [], set()
+    keys = list(grid)
+    for index, combo in enumerate(itertools.product(*(grid[k] for k in keys))):
+        values = dict(zip(keys, combo, strict=True))
+        settings = _merge(defaults, fixed)
+        for k, v in values.items():
+            settings = _set_dotted(settings, k, v)
+        name = "__".join(f"{k.split('.')[-1]}={_label(v)}" for k, v in values.items()) or "job"
+        if name in names:
+            raise UserError(f"{path}: two jobs would share the directory name {name!r}")
+        names.add(name)
+        settings["out"] = str(out / name)
+        try:
+            cfg = config_from_json(settings)
+        except (TypeError, ValueError) as err:
+            raise UserError(f"{path}: job {index} ({name}): {err}") from None
+        if not cfg.dataset:
+            raise UserError(f"{path}: no dataset; set [train] dataset or a [grid] dataset list")
+        jobs.append(Job(index, name, values, cfg))
+    return out, jobs
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
+    if not m or not 1 <= int(m.group(1)) <= int(m.group(2)):
+        raise UserError(f"--shard {text!r}: expected K/N with 1 <= K <= N, e.g. 2/4")
+    return int(m.group(1)), int(m.group(2))
+
+
+def in_shard(job: Job, shard: tuple[int, int]) -> bool:
+    k, n = shard
+    return job.index % n == k - 1
+
+
+# ----------------------------------------------------------------------------------------------
+# job state
+
+
+def job_status(job: Job) -> tuple[str, int]:
+    """("pending" | "running" | "partial" | "done", latest checkpoint step)."""
+    from mcep import checkpoint as ckpt
+
+    out = Path(job.config.out)
+    found = ckpt.list_checkpoints(out / "checkpoints")
+    step = found[-1][0] if found else 0
+    if (out / ".lock").exists() and _lock_alive(out / ".lock"):
+        return "running", step
+    if step >= job.config.steps:
+        return "done", step
+    if step > 0 or (out / "config.json").exists():
+        return "partial", step
+    return "pending", 0
+
+
+def _lock_alive(lock: Path) -> bool:
+    """False for a lock left by a dead process of this host (others: assume alive)."""
+    try:
+        owner = json.loads(lock.read_text())
+    except (OSError, json.JSONDecodeError):
+        return True
+    if owner.get("host") != socket.gethostname():
+        return True
+    try:
+        os.kill(int(owner["pid"]), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, KeyError, ValueError):
+        return True
+    return True
+
+
+def _take_lock(lock: Path) -> bool:
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    if lock.exists() and not _lock_alive(lock):
+        lock.unlink(missing_ok=True)
+    try:
+        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as f:
+        json.dump({"host": socket.gethostname(), "pid": os.getpid()}, f)
+    return True
+
+
+def _check_same_config(job: Job) -> None:
+    """A job directory from an earlier sweep file must have the same settings (but steps)."""
+    from mcep.train import config_to_json, load_run_config
+
+    path = Path(job.config.out)
+    if not (path / "config.json").is_file():
+        return
+    old = config_to_json(load_run_config(path))
+    new = config_to_json(job.config)
+    for key in sorted(set(old) | set(new)):
+        if key in ("steps", "progress"):
+            continue
+        if old.get(key) != new.get(key):
+            raise UserError(
+                f"{path}/config.json: {key} is {old.get(key)!r} but the sweep file now says "
+                f"{new.get(key)!r}; move that directory away or change the sweep's out"
+            )
+
+
+def train_command(job: Job) -> str:
+    """The `mcep train` command line that runs ``job`` on its own."""
+    from mcep.train import TrainConfig, config_to_json
+
+    defaults = config_to_json(TrainConfig())
+    settings = config_to_json(job.config)
+
+    def flags(d: dict, ref: dict, prefix: str) -> list[str]:
+        args: list[str] = []
+        for key, value in d.items():
+            if key == "progress":
+                continue
+            name = f"--{prefix}{key.replace('_', '-')}"
+            if isinstance(value, dict):
+                args += flags(value, ref.get(key, {}), f"{prefix}{key}.")
+            elif value != ref.get(key) or key in ("algo", "dataset", "out"):
+                if isinstance(value, bool):
+                    args.append(name if value else f"--{prefix}no-{key.replace('_', '-')}")
+                elif isinstance(value, (list, tuple)):
+                    args += [name, *(format(v) for v in value)]
+                elif value is None:
+                    args += [name, "None"]
+                else:
+                    args += [name, str(value)]
+        return args
+
+    return " ".join(["mcep", "train", *(shlex.quote(a) for a in flags(settings, defaults, ""))])
+
+
+def run_job(job: Job, progress: bool) -> str:
+    """Train, continue or extend one job; returns what happened."""
+    from mcep.train import train
+
+    status, step = job_status(job)
+    if status == "done":
+        return f"done already (step {step})"
+    if status == "running":
+        return "running elsewhere (locked), skipped"
+    _check_same_config(job)
+    out = Path(job.config.out)
+    lock = out / ".lock"
+    if not _take_lock(lock):
+        return "running elsewhere (locked), skipped"
+    try:
+        resume = (out / "config.json").exists()
+        cfg = dataclasses.replace(job.config, progress=progress)
+        train(cfg, resume=resume, progress=progress)  # writes config.json with the new steps
+        return f"trained to step {job.config.steps}" + (f" (from step {step})" if step else "")
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# the command
+
+
+def report_rows(jobs: list[Job]) -> tuple[list[str], list[list[str]], str]:
+    from mcep.report import read_metrics, score_summary
+
+    keys = list(jobs[0].values) if jobs else []
+    header = ["job", *keys, "policy", "strength", "last score", "step", "seeds"]
+    rows, metrics, refs = [], set(), set()
+    for job in jobs:
+        path = Path(job.config.out) / "metrics.jsonl"
+        summary = score_summary(read_metrics(path)) if path.is_file() else []
+        if not summary:
+            rows.append([str(job.index), *(_label(job.values[k]) for k in keys), "-", "-", "-"])
+            rows[-1] += ["-", "-"]
+            continue
+        for s in summary:
+            metrics.add(s["metric"])
+            refs.add(s["reference_scores"] or "none (raw returns)")
+            rows.append(
+                [
+                    str(job.index),
+                    *(_label(job.values[k]) for k in keys),
+                    s["policy"],
+                    f"{s['strength_name']}={s['strength']:g}",
+                    f"{s['last'][0]:.1f} +- {s['last'][1]:.1f}",
+                    str(s["step"]),
+                    str(s["seeds"]),
+                ]
+            )
+    what = "normalised score" if metrics == {"normalized_score"} else "return or score"
+    notes = (
+        f"*last score*: {what} of the last evaluation, mean +- standard error over the job's "
+        f"seeds; reference scores: {'; '.join(sorted(refs)) or '-'}. Jobs without an "
+        "evaluation yet show '-'."
+    )
+    return header, rows, notes
+
+
+def main(argv: list[str]) -> int:
+    from mcep.report import format_table, markdown_table, write_made_by
+
+    args = tyro.cli(SweepConfig, args=argv, prog="mcep sweep")
+    shard = parse_shard(args.shard)
+    out, jobs = load_sweep(args.spec)
+    mine = [j for j in jobs if in_shard(j, shard)]
+    if args.list:
+        rows = []
+        for j in jobs:
+            status, step = job_status(j)
+            shown = f"{status} (step {step}/{j.config.steps})" if status != "pending" else status
+            rows.append([j.index, (j.index % shard[1]) + 1, j.name, shown])
+        print(f"{args.spec}: {len(jobs)} jobs under {out} (shards of {shard[1]})")
+        print(format_table(["job", "shard", "name", "status"], rows))
+        return 0
+    if args.commands:
+        for j in mine:
+            print(train_command(j))
+        return 0
+    if args.report:
+        header, rows, notes = report_rows(jobs)
+        text = markdown_table(header, rows) + "\n\n" + notes + "\n"
+        print(text, end="")
+        if args.out:
+            write_made_by(args.out, f"Sweep {args.spec}", "mcep sweep", argv, text)
+        return 0
+    print(f"{args.spec}: shard {shard[0]}/{shard[1]} has {len(mine)} of {len(jobs)} jobs")
+    for j in mine:
+        print(f"[job {j.index}] {j.name}: starting", flush=True)
+        print(f"[job {j.index}] {j.name}: {run_job(j, args.progress)}", flush=True)
+    return 0

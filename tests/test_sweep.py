@@ -1,0 +1,169 @@
+"""`mcep sweep`: jobs from a TOML grid, shards, skip/resume/extend, locks, commands, report."""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from mcep.errors import UserError
+from mcep.sweep import in_shard, load_sweep, parse_shard, train_command
+
+
+def write_spec(path, dataset, steps=20, grid="alpha_target = [2.5, 5.0]", extra=""):
+    path.write_text(
+        f"""
+out = "{path.parent / "sweep"}"
+
+[train]
+algo = "td3bc-mcep"
+dataset = "{dataset}"
+env = "Hopper-v5"
+steps = {steps}
+eval_every = 10
+log_every = 10
+eval_episodes = 2
+batch_size = 16
+alpha_eval = [10.0]
+progress = false
+{extra}
+[train.td3bc]
+hidden = [8]
+
+[grid]
+{grid}
+"""
+    )
+    return path
+
+
+def test_jobs_names_order_and_shards(tmp_path):
+    spec = write_spec(
+        tmp_path / "s.toml",
+        "data/x.hdf5",
+        grid='seed = [0, 1]\nalpha_target = [2.5, 5.0]\n"td3bc.policy_noise" = [0.1, 0.2]',
+    )
+    out, jobs = load_sweep(spec)
+    assert out == tmp_path / "sweep"
+    assert len(jobs) == 8
+    first, last = jobs[0], jobs[-1]
+    assert first.name == "seed=0__alpha_target=2.5__policy_noise=0.1"
+    assert last.name == "seed=1__alpha_target=5__policy_noise=0.2"
+    assert (last.config.seed, last.config.alpha_target, last.config.td3bc.policy_noise) == (
+        1,
+        5.0,
+        0.2,
+    )
+    # Fixed settings reach every job, nested ones too; tuples stay tuples.
+    assert all(j.config.td3bc.hidden == (8,) and j.config.alpha_eval == (10.0,) for j in jobs)
+    assert all(j.config.out == str(out / j.name) for j in jobs)
+    assert [j.index for j in jobs if in_shard(j, parse_shard("2/3"))] == [1, 4, 7]
+    assert sorted(j.index for k in (1, 2, 3) for j in jobs if in_shard(j, (k, 3))) == list(range(8))
+
+
+@pytest.mark.parametrize(
+    "grid, extra, message",
+    [
+        (
+            "alpha_targt = [1.0]",
+            "",
+            "'alpha_targt' is not an mcep train setting; did you mean 'alpha_target'",
+        ),
+        ("alpha_target = 2.5", "", "'alpha_target' must be a non-empty list"),
+        ("alpha_target = [2.5, 2.5]", "", "lists a value twice"),
+        ("alpha_target = [2.5]", "stepz = 3", "'stepz' is not an mcep train setting"),
+        ('"td3bc.nope" = [1]', "", "[grid].td3bc: 'nope' is not an mcep train setting"),
+    ],
+)
+def test_bad_sweep_files_give_one_line_errors(tmp_path, grid, extra, message):
+    spec = write_spec(tmp_path / "s.toml", "data/x.hdf5", grid=grid, extra=extra)
+    with pytest.raises(UserError) as err:
+        load_sweep(spec)
+    assert message in str(err.value) and str(spec) in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_bad_shard_and_missing_file(tmp_path):
+    for text in ("0/2", "3/2", "2", "a/b"):
+        with pytest.raises(UserError, match="expected K/N"):
+            parse_shard(text)
+    with pytest.raises(UserError, match="no such sweep file"):
+        load_sweep(tmp_path / "missing.toml")
+
+
+def test_commands_parse_back_to_the_same_config(tmp_path):
+    import tyro
+
+    from mcep.train import TrainConfig
+
+    spec = write_spec(tmp_path / "s.toml", "data/x.hdf5", grid="seeds = [[0, 1], [2]]")
+    _, jobs = load_sweep(spec)
+    for job in jobs:
+        argv = shlex.split(train_command(job))
+        assert argv[:2] == ["mcep", "train"]
+        parsed = tyro.cli(TrainConfig, args=argv[2:])
+        assert parsed == job.config.__class__(**{**job.config.__dict__, "progress": True})
+
+
+def run(capsys, *args):
+    from mcep.cli import main
+
+    code = main(["sweep", *map(str, args)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    return captured.out
+
+
+def test_shards_skip_resume_extend_locks_and_report(hopper_random, tmp_path, capsys):
+    from mcep.train import train
+
+    spec = write_spec(tmp_path / "s.toml", hopper_random)
+    _, jobs = load_sweep(spec)
+    printed = run(capsys, spec, "--shard", "1/2")
+    assert "shard 1/2 has 1 of 2 jobs" in printed and "[job 0]" in printed
+    assert "[job 1]" not in printed
+    listing = run(capsys, spec, "--list", "--shard", "1/2")
+    assert "done (step 20/20)" in listing and "pending" in listing
+
+    # A live lock (this very process) keeps the job for its owner; a dead one is taken over.
+    lock = tmp_path / "sweep" / jobs[1].name / ".lock"
+    lock.parent.mkdir(parents=True)
+    lock.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
+    assert "locked" in run(capsys, spec, "--shard", "2/2")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    lock.write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))
+    assert "trained to step 20" in run(capsys, spec, "--shard", "2/2")
+    assert not lock.exists()
+    assert run(capsys, spec).count("done already") == 2
+
+    # Asking for more steps extends each job exactly as a longer run from scratch.
+    spec = write_spec(tmp_path / "s.toml", hopper_random, steps=30)
+    assert run(capsys, spec).count("trained to step 30 (from step 20)") == 2
+    _, longer = load_sweep(spec)
+    fresh = train(
+        longer[1].config.__class__(**{**longer[1].config.__dict__, "out": str(tmp_path / "fresh")})
+    )
+    got = (tmp_path / "sweep" / jobs[1].name / "metrics.jsonl").read_text()
+    assert got == (fresh / "metrics.jsonl").read_text()
+
+    report = run(capsys, spec, "--report", "--out", tmp_path / "report.md")
+    lines = [x for x in report.splitlines() if x.startswith("| 0 ") or x.startswith("| 1 ")]
+    assert len(lines) == 4  # 2 jobs x (target, evaluation)
+    assert (
+        "| 1 | 5 | target | alpha=5 |" in report and "| 0 | 2.5 | evaluation | alpha=10 |" in report
+    )
+    assert "Made by `mcep sweep" in (tmp_path / "report.md").read_text()
+
+    # A job directory made with other settings is refused, not silently mixed.
+    spec = write_spec(tmp_path / "s.toml", hopper_random, steps=40, extra="batch_size = 32")
+    from mcep.cli import main
+
+    spec.write_text(spec.read_text().replace("batch_size = 16\n", ""))
+    assert main(["sweep", str(spec)]) == 2
+    assert "batch_size is 16 but the sweep file now says 32" in capsys.readouterr().err
