@@ -167,3 +167,38 @@ def test_shards_skip_resume_extend_locks_and_report(hopper_random, tmp_path, cap
     spec.write_text(spec.read_text().replace("batch_size = 16\n", ""))
     assert main(["sweep", str(spec)]) == 2
     assert "batch_size is 16 but the sweep file now says 32" in capsys.readouterr().err
+
+
+def test_several_grids_add_up_and_fixed_stacks_stay_out_of_names(tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text(
+        f"""out = "{tmp_path / "sw"}"
+[train]
+dataset = "data/x.hdf5"
+[[grid]]
+algo = ["td3bc"]
+alpha_target = [2.5, 10.0]
+[[grid]]
+algo = ["td3bc-mcep"]
+alpha_eval = [[5.0, 20.0]]
+"""
+    )
+    _, jobs = load_sweep(spec)
+    assert [j.name for j in jobs] == [
+        "algo=td3bc__alpha_target=2.5",
+        "algo=td3bc__alpha_target=10",
+        "algo=td3bc-mcep",
+    ]
+    assert [j.index for j in jobs] == [0, 1, 2]
+    assert jobs[2].config.alpha_eval == (5.0, 20.0) and jobs[2].config.alpha_target is None
+
+
+def test_every_committed_sweep_file_loads():
+    from pathlib import Path
+
+    files = sorted((Path(__file__).parents[1] / "configs" / "sweeps").glob("*.toml"))
+    assert files
+    for f in files:
+        out, jobs = load_sweep(f)
+        assert jobs and str(out).startswith("runs/sweeps/")
+        assert all(Path(j.config.dataset).name.endswith("-v5.hdf5") for j in jobs)

@@ -15,6 +15,10 @@ of the listed values is one *job*, one run directory under ``out``::
     dataset = ["data/hopper-medium-v5.hdf5", "data/walker2d-medium-v5.hdf5"]
     alpha_target = [2.5, 10]
 
+Several ``[[grid]]`` tables instead of one ``[grid]`` add up their jobs (e.g. plain TD3BC at
+many alphas, then TD3BC-MCEP at one). A job's directory is named by its grid values
+(``dataset=hopper-medium-v5__alpha_target=2.5``).
+
 Jobs are numbered in a fixed order, so ``--shard K/N`` gives machine K of N the jobs
 ``K-1, K-1+N, ...`` with no coordination: copy the file to every machine, run one shard on
 each, then bring the job directories together and ``--report``. A job that is done is
@@ -142,39 +146,46 @@ def load_sweep(path: str | Path) -> tuple[Path, list[Job]]:
         raise UserError(f"{path}: 'out' (the directory for the job directories) is required")
     out = Path(spec["out"])
     fixed = spec.get("train", {})
-    grid = spec.get("grid", {})
-    if not isinstance(fixed, dict) or not isinstance(grid, dict):
-        raise UserError(f"{path}: [train] and [grid] must be tables")
+    grids = spec.get("grid", {})
+    grids = grids if isinstance(grids, list) else [grids]  # [grid] or several [[grid]]
+    if not isinstance(fixed, dict) or not all(isinstance(g, dict) for g in grids):
+        raise UserError(f"{path}: [train] must be a table and [grid] a table or [[grid]] tables")
     _check_fields(TrainConfig, fixed, f"{path} [train]")
-    if "out" in fixed or "out" in grid:
+    if "out" in fixed or any("out" in g for g in grids):
         raise UserError(f"{path}: a job's 'out' is set by the sweep (out/<job name>)")
-    for key, values in grid.items():
-        if not isinstance(values, list) or not values:
-            raise UserError(f"{path} [grid]: {key!r} must be a non-empty list of values")
-        _check_fields(TrainConfig, _set_dotted({}, key, None), f"{path} [grid]")
-        if len({json.dumps(v) for v in values}) != len(values):
-            raise UserError(f"{path} [grid]: {key!r} lists a value twice")
+    for grid in grids:
+        for key, values in grid.items():
+            if not isinstance(values, list) or not values:
+                raise UserError(f"{path} [grid]: {key!r} must be a non-empty list of values")
+            _check_fields(TrainConfig, _set_dotted({}, key, None), f"{path} [grid]")
+            if len({json.dumps(v) for v in values}) != len(values):
+                raise UserError(f"{path} [grid]: {key!r} lists a value twice")
 
     defaults = config_to_json(TrainConfig())
     jobs, names = [], set()
-    keys = list(grid)
-    for index, combo in enumerate(itertools.product(*(grid[k] for k in keys))):
-        values = dict(zip(keys, combo, strict=True))
-        settings = _merge(defaults, fixed)
-        for k, v in values.items():
-            settings = _set_dotted(settings, k, v)
-        name = "__".join(f"{k.split('.')[-1]}={_label(v)}" for k, v in values.items()) or "job"
-        if name in names:
-            raise UserError(f"{path}: two jobs would share the directory name {name!r}")
-        names.add(name)
-        settings["out"] = str(out / name)
-        try:
-            cfg = config_from_json(settings)
-        except (TypeError, ValueError) as err:
-            raise UserError(f"{path}: job {index} ({name}): {err}") from None
-        if not cfg.dataset:
-            raise UserError(f"{path}: no dataset; set [train] dataset or a [grid] dataset list")
-        jobs.append(Job(index, name, values, cfg))
+    for grid in grids:
+        keys = list(grid)
+        # A job's directory name shows its grid values, except a single value that is itself
+        # a list (a fixed stack such as alpha_eval = [[5.0, 10.0, 20.0]]).
+        named = [k for k in keys if len(grid[k]) > 1 or not isinstance(grid[k][0], list)]
+        for combo in itertools.product(*(grid[k] for k in keys)):
+            index = len(jobs)
+            values = dict(zip(keys, combo, strict=True))
+            settings = _merge(defaults, fixed)
+            for k, v in values.items():
+                settings = _set_dotted(settings, k, v)
+            name = "__".join(f"{k.split('.')[-1]}={_label(values[k])}" for k in named) or "job"
+            if name in names:
+                raise UserError(f"{path}: two jobs would share the directory name {name!r}")
+            names.add(name)
+            settings["out"] = str(out / name)
+            try:
+                cfg = config_from_json(settings)
+            except (TypeError, ValueError) as err:
+                raise UserError(f"{path}: job {index} ({name}): {err}") from None
+            if not cfg.dataset:
+                raise UserError(f"{path}: no dataset; set [train] dataset or a [grid] dataset list")
+            jobs.append(Job(index, name, values, cfg))
     return out, jobs
 
 
@@ -318,15 +329,15 @@ def run_job(job: Job, progress: bool) -> str:
 def report_rows(jobs: list[Job]) -> tuple[list[str], list[list[str]], str]:
     from mcep.report import read_metrics, score_summary
 
-    keys = list(jobs[0].values) if jobs else []
+    keys = list(dict.fromkeys(k for j in jobs for k in j.values))  # over every [[grid]]
     header = ["job", *keys, "policy", "strength", "last score", "step", "seeds"]
     rows, metrics, refs = [], set(), set()
     for job in jobs:
+        shown = [_label(job.values[k]) if k in job.values else "-" for k in keys]
         path = Path(job.config.out) / "metrics.jsonl"
         summary = score_summary(read_metrics(path)) if path.is_file() else []
         if not summary:
-            rows.append([str(job.index), *(_label(job.values[k]) for k in keys), "-", "-", "-"])
-            rows[-1] += ["-", "-"]
+            rows.append([str(job.index), *shown, "-", "-", "-", "-", "-"])
             continue
         for s in summary:
             metrics.add(s["metric"])
@@ -334,7 +345,7 @@ def report_rows(jobs: list[Job]) -> tuple[list[str], list[list[str]], str]:
             rows.append(
                 [
                     str(job.index),
-                    *(_label(job.values[k]) for k in keys),
+                    *shown,
                     s["policy"],
                     f"{s['strength_name']}={s['strength']:g}",
                     f"{s['last'][0]:.1f} +- {s['last'][1]:.1f}",
