@@ -90,11 +90,23 @@ def test_mcep_choose_on_a_tiny_run(hopper_random, tmp_path, capsys):
     )
     out = train(cfg)
     capsys.readouterr()
-    flags = ["--fqe.steps", "200", "--fqe.hidden", "16", "16", "--no-progress"]
+    flags = [
+        "--fqe.steps",
+        "200",
+        "--fqe.tau",
+        "0.005",
+        "--fqe.hidden",
+        "16",
+        "16",
+        "--no-progress",
+    ]
     assert main(["choose", str(out), *flags, "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
     saved = json.loads((out / "choose.json").read_text())
     assert printed == saved
+    assert (out / "choose.png").stat().st_size > 0
+    trace = saved["fqe_trace"]
+    assert trace["updates"] == [200] and trace["averaged_chunks"] == 1
     assert [(p["policy"], p["strength"]) for p in saved["policies"]] == [
         ("target", 2.5),
         ("evaluation", 10.0),
@@ -109,6 +121,8 @@ def test_mcep_choose_on_a_tiny_run(hopper_random, tmp_path, capsys):
     for p in saved["policies"]:
         assert len(p["fqe_value_per_seed"]) == 2
         assert p["fqe_value"] == pytest.approx(np.mean(p["fqe_value_per_seed"]))
+    for p, curve in zip(saved["policies"], trace["values"], strict=True):
+        assert p["fqe_value"] == pytest.approx(curve[-1])
         assert p["online_score"] is not None and p["online_episodes"] == 2
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     online = np.mean(

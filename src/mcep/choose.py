@@ -42,7 +42,7 @@ from mcep.errors import UserError
 class FQEConfig:
     """Hyper-parameters of the FQE critics (one per evaluated policy)."""
 
-    steps: int = 50_000
+    steps: int = 30_000
     """Gradient updates of every FQE critic."""
     batch_size: int = 256
     """Transitions per update (the same minibatch for every policy)."""
@@ -50,8 +50,13 @@ class FQEConfig:
     """Adam learning rate of the FQE critics."""
     hidden: tuple[int, ...] = (256, 256)
     """Hidden layer sizes of an FQE critic."""
-    tau: float = 0.005
-    """Polyak rate of the FQE target critics."""
+    tau: float = 0.02
+    """Polyak rate of the FQE target critics. FQE's values converge at a rate of about
+    tau * (1 - discount) per update: at discount 0.99 the 0.005 of TD3 needs ~100k updates on
+    Hopper, 0.02 about 20k (measured, results/choose/README.md)."""
+    average_last: float = 0.25
+    """A policy's value is the mean of its estimates (one per 1000 updates) over this final
+    fraction of the updates, which smooths the minibatch noise of the last one."""
     discount: float | None = None
     """Discount of the evaluated return (default: the run's own discount)."""
 
@@ -254,6 +259,8 @@ class ChooseConfig:
     """Seed of the FQE critics and their minibatches."""
     out: str | None = None
     """Also write the result as JSON to this file (default: RUN/choose.json)."""
+    plot: bool = True
+    """Also plot every policy's FQE value against FQE updates, next to the JSON (.png)."""
     json: bool = False
     """Print the result as one JSON object instead of a table."""
     progress: bool = True
@@ -327,8 +334,9 @@ def choose(args: ChooseConfig) -> dict:
         desc=f"FQE of {n_seeds * n_slots} policies",
         trace_obs=obs[starts],
     )
-    v_start = policy_values(value, fqe_states, flat, obs[starts], jax.random.fold_in(key, 1))
-    v_start = v_start.reshape(n_seeds, n_slots)
+    trace = trace.reshape(len(trace), n_seeds, n_slots)  # after every chunk of updates
+    n_avg = max(1, round(args.fqe.average_last * len(trace)))
+    v_start = trace[-n_avg:].mean(axis=0)
 
     critic_start = None
     if agent.base.q_value is not None and agent.base.critic_params is not None:
@@ -402,6 +410,13 @@ def choose(args: ChooseConfig) -> dict:
         "fqe": asdict(args.fqe) | {"discount": discount},
         "fqe_seed": args.seed,
         "fqe_final_td_loss": [float(x) for x in losses[-1]],
+        # Every policy's FQE value (mean over seeds) after every chunk of updates; the last
+        # ``averaged_chunks`` are averaged into fqe_value.
+        "fqe_trace": {
+            "updates": [min((i + 1) * CHUNK, args.fqe.steps) for i in range(len(trace))],
+            "values": [[float(v) for v in trace[:, :, j].mean(axis=1)] for j in range(n_slots)],
+            "averaged_chunks": n_avg,
+        },
         "online_score_kind": None
         if not with_online
         else ("normalized_score" if ref else "return_mean"),
@@ -416,6 +431,34 @@ def choose(args: ChooseConfig) -> dict:
         },
         "rank_correlation_fqe_vs_online": corr,
     }
+
+
+def plot_trace(result: dict, path: Path) -> None:
+    """FQE value against updates, one line per policy, the averaged window shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    trace = result["fqe_trace"]
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for p, values in zip(result["policies"], trace["values"], strict=True):
+        label = f"{p['policy']} {result['strength_name']}={p['strength']:g}"
+        ax.plot(trace["updates"], values, label=label)
+    n = trace["averaged_chunks"]
+    lo = trace["updates"][-n - 1] if n < len(trace["updates"]) else 0
+    ax.axvspan(lo, trace["updates"][-1], color="0.9", zorder=0, label="averaged")
+    ax.set_xlabel("FQE updates")
+    ax.set_ylabel("FQE value at episode starts")
+    ax.set_title(
+        f"{result['algo']} on {result['env_id']}, step {result['checkpoint_step']}, "
+        f"mean over {len(result['seeds'])} seed(s)",
+        fontsize=9,
+    )
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def format_choice(result: dict) -> str:
@@ -451,8 +494,10 @@ def format_choice(result: dict) -> str:
         f"{result['run']} ({result['algo']}), checkpoint at step {result['checkpoint_step']}, "
         f"{result['env_id']}, {n} seed{'s' if n > 1 else ''}",
         f"FQE: {result['fqe']['steps']} updates per policy, discount {result['discount']:g}, "
-        f"values = mean discounted return from {result['start_states']} episode-start states "
-        "(environment reward units; mean +- standard error over seeds)",
+        f"tau {result['fqe']['tau']:g}; value = mean discounted return from "
+        f"{result['start_states']} episode-start states (environment reward units), averaged "
+        f"over the last {result['fqe_trace']['averaged_chunks']} of "
+        f"{len(result['fqe_trace']['updates'])} estimates; mean +- standard error over seeds",
         format_table(
             ["policy", name, "FQE value", "run critic Q", f"online {kind} (not used)", ""], rows
         ),
@@ -480,6 +525,8 @@ def main(argv: list[str]) -> int:
     out = Path(args.out) if args.out else Path(args.run) / "choose.json"
     text = json.dumps(result, indent=1) + "\n"
     atomic_write_bytes(out, lambda f: f.write(text.encode()))
+    if args.plot:
+        plot_trace(result, out.with_suffix(".png"))
     if args.json:
         print(json.dumps(result))
     else:
