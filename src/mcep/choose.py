@@ -51,9 +51,9 @@ class FQEConfig:
     hidden: tuple[int, ...] = (256, 256)
     """Hidden layer sizes of an FQE critic."""
     tau: float = 0.02
-    """Polyak rate of the FQE target critics. FQE's values converge at a rate of about
-    tau * (1 - discount) per update: at discount 0.99 the 0.005 of TD3 needs ~100k updates on
-    Hopper, 0.02 about 20k (measured, results/choose/README.md)."""
+    """Polyak rate of the FQE target critics. The estimates approach their fixed point at a
+    rate of about tau * (1 - discount) per update, so TD3's 0.005 needs several times more
+    updates at discount 0.99; check convergence in choose.png."""
     average_last: float = 0.25
     """A policy's value is the mean of its estimates (one per 1000 updates) over this final
     fraction of the updates, which smooths the minibatch noise of the last one."""
