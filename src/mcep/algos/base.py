@@ -103,6 +103,24 @@ def gradient_step(loss_fn, params: Params, optimizer, opt_state, *args):
     return optax.apply_updates(params, updates), opt_state, info
 
 
+def init_actor_critic(key, spec: Spec, init_actor, critic_net, actor_opt, critic_opt) -> dict:
+    """The fields every actor-critic state starts with: actor and critic from split keys (actor
+    first), the critic's target a copy of it, and both optimiser states. Unpack into a state:
+    ``State(**init_actor_critic(...), extra=...)``."""
+    import jax.numpy as jnp
+
+    k_actor, k_critic = jax.random.split(key)
+    actor = init_actor(k_actor, spec)
+    critic = critic_net.init(k_critic, jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim)))
+    return {
+        "critic": critic,
+        "critic_target": critic,
+        "critic_opt": critic_opt.init(critic),
+        "actor": actor,
+        "actor_opt": actor_opt.init(actor),
+    }
+
+
 def soft_update(target: Params, online: Params, tau: float) -> Params:
     """Polyak averaging: target <- (1 - tau) target + tau online."""
     return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)

@@ -47,6 +47,7 @@ from mcep.algos.base import (
     Spec,
     every_step,
     gradient_step,
+    init_actor_critic,
     soft_update,
 )
 from mcep.nets import (
@@ -141,18 +142,10 @@ def make_cql(cfg: CQLConfig, min_q_weight: float = 5.0) -> Algorithm:
         return TanhGaussianActor(spec.act_dim, cfg.hidden).init(key, jnp.zeros((1, spec.obs_dim)))
 
     def init(key: jax.Array, spec: Spec) -> CQLState:
-        k_actor, k_critic = jax.random.split(key)
-        actor = init_actor(k_actor, spec)
-        critic = critic_net.init(
-            k_critic, jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
-        )
+        fields = init_actor_critic(key, spec, init_actor, critic_net, actor_opt, critic_opt)
         zero = jnp.zeros((), jnp.float32)  # alpha = alpha' = 1 at the start, as officially
         return CQLState(
-            critic=critic,
-            critic_target=critic,
-            critic_opt=critic_opt.init(critic),
-            actor=actor,
-            actor_opt=actor_opt.init(actor),
+            **fields,
             log_alpha=zero,
             alpha_opt=alpha_opt.init(zero),
             log_alpha_prime=zero,

@@ -44,6 +44,7 @@ from mcep.algos.base import (
     Spec,
     every_step,
     gradient_step,
+    init_actor_critic,
     soft_update,
 )
 from mcep.nets import (
@@ -106,18 +107,8 @@ def make_crr(cfg: CRRConfig, beta_target: float = 1.0) -> Algorithm:
         return TanhGaussianActor(spec.act_dim, cfg.hidden).init(key, jnp.zeros((1, spec.obs_dim)))
 
     def init(key: jax.Array, spec: Spec) -> CRRState:
-        k_actor, k_critic = jax.random.split(key)
-        actor = init_actor(k_actor, spec)
-        critic = critic_net.init(
-            k_critic, jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
-        )
-        return CRRState(
-            critic=critic,
-            critic_target=critic,
-            critic_opt=critic_opt.init(critic),
-            actor=actor,
-            actor_opt=actor_opt.init(actor),
-        )
+        fields = init_actor_critic(key, spec, init_actor, critic_net, actor_opt, critic_opt)
+        return CRRState(**fields)
 
     def act(actor_params: Params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
         mean, _ = dist(actor_params, obs)

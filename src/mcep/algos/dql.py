@@ -33,6 +33,7 @@ from mcep.algos.base import (
     Spec,
     every_step,
     gradient_step,
+    init_actor_critic,
     soft_update,
 )
 from mcep.nets import DiffusionNoiseNet, MishCriticEnsemble
@@ -294,19 +295,8 @@ def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
         )
 
     def init(key: jax.Array, spec: Spec) -> DQLState:
-        k_actor, k_critic = jax.random.split(key)
-        actor = init_actor(k_actor, spec)
-        critic = critic_net.init(
-            k_critic, jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
-        )
-        return DQLState(
-            critic=critic,
-            critic_target=critic,
-            critic_opt=critic_opt.init(critic),
-            actor=actor,
-            actor_ema=actor,
-            actor_opt=actor_opt.init(actor),
-        )
+        fields = init_actor_critic(key, spec, init_actor, critic_net, actor_opt, critic_opt)
+        return DQLState(**fields, actor_ema=fields["actor"])
 
     def critic_loss(critic_params, state: DQLState, batch: Batch, key):
         next_v = next_state_value(

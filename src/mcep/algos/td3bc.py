@@ -14,7 +14,15 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mcep.algos.base import Algorithm, Batch, Params, Spec, gradient_step, soft_update
+from mcep.algos.base import (
+    Algorithm,
+    Batch,
+    Params,
+    Spec,
+    gradient_step,
+    init_actor_critic,
+    soft_update,
+)
 from mcep.nets import Critic, CriticEnsemble, DeterministicActor
 
 
@@ -78,19 +86,8 @@ def make_td3bc(cfg: TD3BCConfig, alpha_target: float = 2.5) -> Algorithm:
         return actor_net(spec).init(key, jnp.zeros((1, spec.obs_dim)))
 
     def init(key: jax.Array, spec: Spec) -> TD3BCState:
-        k_actor, k_critic = jax.random.split(key)
-        actor = init_actor(k_actor, spec)
-        critic = critic_net.init(
-            k_critic, jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
-        )
-        return TD3BCState(
-            critic=critic,
-            critic_target=critic,
-            critic_opt=critic_opt.init(critic),
-            actor=actor,
-            actor_target=actor,
-            actor_opt=actor_opt.init(actor),
-        )
+        fields = init_actor_critic(key, spec, init_actor, critic_net, actor_opt, critic_opt)
+        return TD3BCState(**fields, actor_target=fields["actor"])
 
     def act(actor_params: Params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
         return _actor(actor_params).apply(actor_params, obs)
