@@ -159,10 +159,21 @@ def test_shards_skip_resume_extend_locks_and_report(hopper_random, tmp_path, cap
         "| 1 | 5 | target | alpha=5 |" in report and "| 0 | 2.5 | evaluation | alpha=10 |" in report
     )
     assert "Made by `mcep sweep" in (tmp_path / "report.md").read_text()
+    assert "chosen" not in "".join(lines)
+
+    # After `mcep choose` on a job, its report row of the chosen policy says so.
+    from mcep.cli import main
+
+    job0 = tmp_path / "sweep" / jobs[0].name
+    fqe = ["--fqe.steps", "50", "--fqe.hidden", "8", "--no-progress", "--no-plot"]
+    assert main(["choose", str(job0), *fqe, "--json"]) == 0
+    chosen = json.loads(capsys.readouterr().out)["chosen"]
+    lines = [x for x in run(capsys, spec, "--report").splitlines() if x.endswith("| chosen |")]
+    assert len(lines) == 1 and lines[0].startswith("| 0 ")
+    assert f"| {chosen['policy']} | alpha={chosen['strength']:g} |" in lines[0]
 
     # A job directory made with other settings is refused, not silently mixed.
     spec = write_spec(tmp_path / "s.toml", hopper_random, steps=40, extra="batch_size = 32")
-    from mcep.cli import main
 
     spec.write_text(spec.read_text().replace("batch_size = 16\n", ""))
     assert main(["sweep", str(spec)]) == 2

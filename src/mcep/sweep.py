@@ -326,19 +326,34 @@ def run_job(job: Job, progress: bool) -> str:
 # the command
 
 
+def _offline_choice(run: Path, step: int) -> tuple[str, float] | None:
+    """(policy, strength) that ``mcep choose`` picked for this run's checkpoint at ``step``."""
+    path = run / "choose.json"
+    if not path.is_file():
+        return None
+    try:
+        result = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None
+    if result.get("checkpoint_step") != step:
+        return None  # chosen at another checkpoint: not this row's policy
+    return result["chosen"]["policy"], float(result["chosen"]["strength"])
+
+
 def report_rows(jobs: list[Job]) -> tuple[list[str], list[list[str]], str]:
     from mcep.report import read_metrics, score_summary
 
     keys = list(dict.fromkeys(k for j in jobs for k in j.values))  # over every [[grid]]
-    header = ["job", *keys, "policy", "strength", "last score", "step", "seeds"]
+    header = ["job", *keys, "policy", "strength", "last score", "step", "seeds", "offline choice"]
     rows, metrics, refs = [], set(), set()
     for job in jobs:
         shown = [_label(job.values[k]) if k in job.values else "-" for k in keys]
         path = Path(job.config.out) / "metrics.jsonl"
         summary = score_summary(read_metrics(path)) if path.is_file() else []
         if not summary:
-            rows.append([str(job.index), *shown, "-", "-", "-", "-", "-"])
+            rows.append([str(job.index), *shown, "-", "-", "-", "-", "-", ""])
             continue
+        chosen = _offline_choice(Path(job.config.out), summary[0]["step"])
         for s in summary:
             metrics.add(s["metric"])
             refs.add(s["reference_scores"] or "none (raw returns)")
@@ -351,13 +366,15 @@ def report_rows(jobs: list[Job]) -> tuple[list[str], list[list[str]], str]:
                     f"{s['last'][0]:.1f} +- {s['last'][1]:.1f}",
                     str(s["step"]),
                     str(s["seeds"]),
+                    "chosen" if chosen == (s["policy"], s["strength"]) else "",
                 ]
             )
     what = "normalised score" if metrics == {"normalized_score"} else "return or score"
     notes = (
         f"*last score*: {what} of the last evaluation, mean +- standard error over the job's "
         f"seeds; reference scores: {'; '.join(sorted(refs)) or '-'}. Jobs without an "
-        "evaluation yet show '-'."
+        "evaluation yet show '-'. *offline choice*: the policy `mcep choose` picked from the "
+        "same checkpoint (FQE, no environment steps), where it has been run."
     )
     return header, rows, notes
 
