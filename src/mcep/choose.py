@@ -521,6 +521,10 @@ def main(argv: list[str]) -> int:
     args = tyro.cli(ChooseConfig, args=argv, prog="mcep choose")
     if not math.isfinite(args.fqe.lr) or args.fqe.lr <= 0:
         raise UserError(f"--fqe.lr must be positive, got {args.fqe.lr}")
+    if not 0.0 < args.fqe.average_last <= 1.0:
+        raise UserError(f"--fqe.average-last must be in (0, 1], got {args.fqe.average_last}")
+    if not 0.0 < args.fqe.tau <= 1.0:
+        raise UserError(f"--fqe.tau must be in (0, 1], got {args.fqe.tau}")
     result = choose(args)
     out = Path(args.out) if args.out else Path(args.run) / "choose.json"
     text = json.dumps(result, indent=1) + "\n"
