@@ -251,7 +251,7 @@ class ChooseConfig:
     """Choose a run's evaluation strength offline: fitted Q evaluation (FQE) of every policy of
     its latest checkpoint on the run's own dataset, no environment steps."""
 
-    run: Annotated[str, tyro.conf.Positional]
+    run: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
     """Run directory written by ``mcep train``."""
     fqe: FQEConfig = field(default_factory=FQEConfig)
     """FQE hyper-parameters."""

@@ -50,7 +50,7 @@ from mcep.errors import UserError
 class SweepConfig:
     """Run (a shard of) a grid of training runs described by a TOML sweep file."""
 
-    spec: Annotated[str, tyro.conf.Positional]
+    spec: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SWEEP_FILE")]
     """The sweep file (TOML): out, [train] fixed settings, [grid] lists of values."""
     shard: str = "1/1"
     """K/N: run only the jobs of shard K of N (jobs K-1, K-1+N, ...), e.g. 2/4 on the second
