@@ -135,8 +135,11 @@ def test_mcep_choose_on_a_tiny_run(hopper_random, tmp_path, capsys):
     assert saved["checkpoint_step"] == 20 and saved["seeds"] == [0, 1]
 
     # The same seed gives the same choice and values; the table names the chosen policy.
-    assert main(["choose", str(out), *flags, "--out", str(tmp_path / "again.json")]) == 0
+    md = tmp_path / "choice.md"
+    again_flags = ["--out", str(tmp_path / "again.json"), "--markdown", str(md)]
+    assert main(["choose", str(out), *flags, *again_flags]) == 0
     table = capsys.readouterr().out
+    assert "Made by `mcep choose" in md.read_text() and "<- chosen" in md.read_text()
     again = json.loads((tmp_path / "again.json").read_text())
     assert [p["fqe_value"] for p in again["policies"]] == values
     assert "<- chosen" in table and "chosen offline:" in table

@@ -261,6 +261,8 @@ class ChooseConfig:
     """Also write the result as JSON to this file (default: RUN/choose.json)."""
     plot: bool = True
     """Also plot every policy's FQE value against FQE updates, next to the JSON (.png)."""
+    markdown: str | None = None
+    """Also write the printed table and the command that made it to this markdown file."""
     json: bool = False
     """Print the result as one JSON object instead of a table."""
     progress: bool = True
@@ -531,6 +533,11 @@ def main(argv: list[str]) -> int:
     atomic_write_bytes(out, lambda f: f.write(text.encode()))
     if args.plot:
         plot_trace(result, out.with_suffix(".png"))
+    if args.markdown:
+        from mcep.report import write_made_by
+
+        body = f"```\n{format_choice(result)}\n```\n"
+        write_made_by(args.markdown, f"Offline choice for {args.run}", "mcep choose", argv, body)
     if args.json:
         print(json.dumps(result))
     else:
