@@ -134,7 +134,9 @@ def test_shards_skip_resume_extend_locks_and_report(hopper_random, tmp_path, cap
     lock = tmp_path / "sweep" / jobs[1].name / ".lock"
     lock.parent.mkdir(parents=True)
     lock.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
-    assert "locked" in run(capsys, spec, "--shard", "2/2")
+    assert f"locked by pid {os.getpid()} on {socket.gethostname()}" in run(
+        capsys, spec, "--shard", "2/2"
+    )
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     lock.write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))

@@ -238,6 +238,15 @@ def _lock_alive(lock: Path) -> bool:
     return True
 
 
+def _locked_message(lock: Path) -> str:
+    try:
+        owner = json.loads(lock.read_text())
+        who = f"pid {owner['pid']} on {owner['host']}"
+    except (OSError, json.JSONDecodeError, KeyError):
+        who = "another process"
+    return f"skipped: locked by {who} ({lock}; delete it if that process is gone)"
+
+
 def _take_lock(lock: Path) -> bool:
     lock.parent.mkdir(parents=True, exist_ok=True)
     if lock.exists() and not _lock_alive(lock):
@@ -307,12 +316,12 @@ def run_job(job: Job, progress: bool) -> str:
     if status == "done":
         return f"done already (step {step})"
     if status == "running":
-        return "running elsewhere (locked), skipped"
+        return _locked_message(Path(job.config.out) / ".lock")
     _check_same_config(job)
     out = Path(job.config.out)
     lock = out / ".lock"
     if not _take_lock(lock):
-        return "running elsewhere (locked), skipped"
+        return _locked_message(Path(job.config.out) / ".lock")
     try:
         resume = (out / "config.json").exists()
         cfg = dataclasses.replace(job.config, progress=progress)
