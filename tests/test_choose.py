@@ -146,3 +146,26 @@ def test_mcep_choose_on_a_tiny_run(hopper_random, tmp_path, capsys):
 
     assert main(["choose", str(tmp_path / "nothing")]) == 2
     assert "config.json" in capsys.readouterr().err
+
+
+def test_window_drift_against_hand_values():
+    from mcep.choose import window_drift
+
+    # a line 100 -> 106 over the window: +6% of the mean 103
+    assert window_drift([100.0, 102.0, 104.0, 106.0]) == pytest.approx(6.0 / 103.0)
+    assert window_drift([50.0, 50.0, 50.0]) == pytest.approx(0.0)
+    assert window_drift([10.0, 9.0, 8.0]) == pytest.approx(-2.0 / 9.0)
+    assert window_drift([1.0, 2.0]) is None  # too short to fit a line
+
+
+def test_pick_skips_unconverged_policies_and_falls_back_to_the_target():
+    from mcep.choose import pick
+
+    def pol(value, ok):
+        return {"fqe_value": value, "fqe_converged": ok}
+
+    best, why = pick([pol(240, True), pol(300, True), pol(380, False), pol(480, False)])
+    assert best == 1 and "converged" in why
+    best, why = pick([pol(240, False), pol(300, False)])
+    assert best == 0 and "kept the target policy" in why
+    assert pick([pol(240, True), pol(300, True)])[0] == 1

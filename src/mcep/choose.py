@@ -14,6 +14,12 @@ checkpoint with the dataset alone:
   reward units.
 - All policies (every seed, every slot) are evaluated together under ``vmap`` and see the same
   minibatches, so their differences are not blurred by different data noise.
+- **Convergence check.** For a policy that stays where the data is, FQE settles at its fixed
+  point; for one that leaves it, FQE bootstraps from values at actions nothing in the data
+  constrains, and its estimate keeps rising. A policy whose estimate still drifts over the
+  averaged window by more than ``max_drift`` (relative) is not chosen; if none has settled,
+  the target policy is kept. This rule is ours, written after one run showed the pattern
+  (results/choose/): treat it as a hypothesis to check on more runs.
 
 Why not the run's own critic: it was trained to evaluate the target policy, and milder
 evaluation policies move to actions where it is least trustworthy, so Q(s, pi(s)) tends to
@@ -57,6 +63,12 @@ class FQEConfig:
     average_last: float = 0.25
     """A policy's value is the mean of its estimates (one per 1000 updates) over this final
     fraction of the updates, which smooths the minibatch noise of the last one."""
+    max_drift: float = 0.03
+    """A policy's estimate counts as converged when, over the averaged window, the straight
+    line through its (seed-mean) estimates changes by at most this fraction of their mean.
+    Estimates that keep rising are the signature of FQE bootstrapping from actions the data
+    does not cover; only converged policies can be chosen (none converged: the target
+    policy). Negative: no convergence check."""
     discount: float | None = None
     """Discount of the evaluated return (default: the run's own discount)."""
 
@@ -222,6 +234,26 @@ def policy_values(value, states, policies, obs: np.ndarray, key, block: int = 40
     return total / obs.shape[0]
 
 
+def pick(policies: list[dict]) -> tuple[int, str]:
+    """(index, reason): the highest ``fqe_value`` among the ``fqe_converged`` policies, or the
+    target policy (index 0, the strongly constrained one: the safe default) if none is."""
+    converged = [j for j, p in enumerate(policies) if p["fqe_converged"]]
+    if not converged:
+        return 0, "no policy's FQE estimate converged: kept the target policy"
+    best = max(converged, key=lambda j: policies[j]["fqe_value"])
+    return best, "highest FQE value among the policies whose estimate converged"
+
+
+def window_drift(values) -> float | None:
+    """Relative change over ``values`` of their least-squares line: slope * (n - 1) / |mean|
+    (None for fewer than 3 values or a zero mean)."""
+    v = np.asarray(values, np.float64)
+    if v.size < 3 or v.mean() == 0:
+        return None
+    slope = np.polyfit(np.arange(v.size), v, 1)[0]
+    return float(slope * (v.size - 1) / abs(v.mean()))
+
+
 def rank_correlation(a, b) -> float | None:
     """Spearman's rank correlation of two sequences (average ranks for ties); None if < 3."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
@@ -339,6 +371,7 @@ def choose(args: ChooseConfig) -> dict:
     trace = trace.reshape(len(trace), n_seeds, n_slots)  # after every chunk of updates
     n_avg = max(1, round(args.fqe.average_last * len(trace)))
     v_start = trace[-n_avg:].mean(axis=0)
+    drift = [window_drift(trace[-n_avg:, :, j].mean(axis=1)) for j in range(n_slots)]
 
     critic_start = None
     if agent.base.q_value is not None and agent.base.critic_params is not None:
@@ -378,13 +411,17 @@ def choose(args: ChooseConfig) -> dict:
                 "fqe_value": fqe_mean,
                 "fqe_value_stderr": fqe_se,
                 "fqe_value_per_seed": [float(v) for v in v_start[:, j]],
+                "fqe_drift": drift[j],
+                "fqe_converged": args.fqe.max_drift < 0
+                or drift[j] is None
+                or abs(drift[j]) <= args.fqe.max_drift,
                 "critic_value": None if critic_start is None else float(critic_start[:, j].mean()),
                 "online_score": None if score is None else score[0],
                 "online_score_stderr": None if score is None else score[1],
                 "online_episodes": episodes,
             }
         )
-    best = int(np.argmax([p["fqe_value"] for p in policies]))
+    best, reason = pick(policies)
     with_online = [p for p in policies if p["online_score"] is not None]
     corr = (
         rank_correlation(
@@ -406,7 +443,8 @@ def choose(args: ChooseConfig) -> dict:
         "checkpoint_step": step,
         "seeds": list(cfg.seed_list),
         "strength_name": agent.base.strength_name,
-        "criterion": "FQE value at the dataset's episode-start states (mean over seeds)",
+        "criterion": "highest FQE value at the dataset's episode-start states (mean over seeds) "
+        "among the policies whose FQE estimate converged (|drift| <= max_drift)",
         "discount": discount,
         "start_states": int(starts.size),
         "fqe": asdict(args.fqe) | {"discount": discount},
@@ -425,6 +463,7 @@ def choose(args: ChooseConfig) -> dict:
         "reference_scores": ref["source"] if ref else None,
         "policies": policies,
         "chosen": {"policy": policies[best]["policy"], "strength": policies[best]["strength"]},
+        "chosen_because": reason,
         "online_best": None
         if online_best is None
         else {
@@ -478,11 +517,15 @@ def format_choice(result: dict) -> str:
             if p["online_score"] is None
             else f"{p['online_score']:.1f} +- {p['online_score_stderr']:.1f}"
         )
+        drift = "-" if p["fqe_drift"] is None else f"{100 * p['fqe_drift']:+.1f}%"
+        if not p["fqe_converged"]:
+            drift += " (not converged)"
         rows.append(
             [
                 p["policy"],
                 f"{p['strength']:g}",
                 f"{p['fqe_value']:.1f} +- {p['fqe_value_stderr']:.1f}",
+                drift,
                 "-" if p["critic_value"] is None else f"{p['critic_value']:.1f}",
                 online,
                 "<- chosen" if chosen else "",
@@ -501,11 +544,14 @@ def format_choice(result: dict) -> str:
         f"over the last {result['fqe_trace']['averaged_chunks']} of "
         f"{len(result['fqe_trace']['updates'])} estimates; mean +- standard error over seeds",
         format_table(
-            ["policy", name, "FQE value", "run critic Q", f"online {kind} (not used)", ""], rows
+            ["policy", name, "FQE value", "drift", "run critic Q", f"online {kind} (not used)", ""],
+            rows,
         ),
     ]
     c = result["chosen"]
-    lines.append(f"chosen offline: {c['policy']} {name}={c['strength']:g} (highest FQE value)")
+    lines.append(
+        f"chosen offline: {c['policy']} {name}={c['strength']:g} ({result['chosen_because']})"
+    )
     if result["online_best"] is not None:
         o, corr = result["online_best"], result["rank_correlation_fqe_vs_online"]
         lines.append(
