@@ -16,7 +16,11 @@ from mcep.errors import UserError
 
 # command words -> (module, function, one-line summary)
 COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
-    ("train",): ("mcep.train", "main", "train TD3BC, AWAC or DQL, each plain or with MCEP"),
+    ("train",): (
+        "mcep.train",
+        "main",
+        "train an algorithm (td3bc, awac, dql, ...), plain or with MCEP",
+    ),
     ("evaluate",): ("mcep.evaluate", "main", "evaluate the latest checkpoint of a run"),
     ("demo",): ("mcep.demo", "main", "make a small dataset, train TD3BC-MCEP, print scores"),
     ("bench",): ("mcep.bench", "main", "measure update throughput at the paper's sizes"),
