@@ -193,24 +193,20 @@ def test_refuses_to_overwrite_a_run(hopper_random, tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["metrics.jsonl"]
 
 
-def test_bench_prints_one_json_line(capsys):
-    code, out, _ = run_cli(
-        [
-            "bench",
-            "--algo",
-            "td3bc-mcep",
-            "--steps",
-            "20",
-            "--chunk",
-            "10",
-            "--transitions",
-            "1000",
-            "--json",
-        ],
-        capsys,
+def test_bench_prints_one_json_line():
+    # In a fresh process, as a user runs it: `mcep bench` turns the compilation cache off to
+    # time a real compile, and toggling that inside a process that already used the cache
+    # (this test process) once hung XLA's CPU compiler in CI.
+    import subprocess
+    import sys
+
+    argv = ["bench", "--algo", "td3bc-mcep", "--steps", "20", "--chunk", "10"]
+    argv += ["--transitions", "1000", "--json"]
+    done = subprocess.run(
+        [sys.executable, "-m", "mcep.cli", *argv], capture_output=True, text=True, timeout=600
     )
-    assert code == 0
-    (line,) = out.splitlines()
+    assert done.returncode == 0, done.stderr
+    (line,) = done.stdout.splitlines()
     result = json.loads(line)
     assert result["algo"] == "td3bc-mcep" and result["num_eval_policies"] == 1
     assert result["updates_per_s"] > 0 and result["compile_s"] > 0
