@@ -303,15 +303,15 @@ class ChooseConfig:
 
 def _online_scores(run_dir: Path, step: int) -> dict[tuple[int, str, float], dict]:
     """The run's own evaluation rows at ``step``, keyed by (seed, role, strength)."""
+    from mcep.report import read_metrics
+
     path = run_dir / "metrics.jsonl"
-    found: dict[tuple[int, str, float], dict] = {}
-    if not path.is_file():
-        return found
-    for line in path.read_text().splitlines():
-        row = json.loads(line)
-        if row.get("step") == step and "return_mean" in row:
-            found[(row["seed"], row["policy"], float(row["strength"]))] = row
-    return found
+    rows = read_metrics(path) if path.is_file() else []
+    return {
+        (r["seed"], r["policy"], float(r["strength"])): r
+        for r in rows
+        if r.get("step") == step and "return_mean" in r
+    }
 
 
 def choose(args: ChooseConfig) -> dict:
@@ -321,6 +321,7 @@ def choose(args: ChooseConfig) -> dict:
     from mcep.data import load_dataset
     from mcep.evaluate import load_latest
     from mcep.report import mean_stderr
+    from mcep.train import make_q_probe_fn
 
     run_dir = Path(args.run)
     cfg, facts, agent, states, obs_mean, obs_std, step = load_latest(run_dir)
@@ -374,22 +375,11 @@ def choose(args: ChooseConfig) -> dict:
     drift = [window_drift(trace[-n_avg:, :, j].mean(axis=1)) for j in range(n_slots)]
 
     critic_start = None
-    if agent.base.q_value is not None and agent.base.critic_params is not None:
+    q_probe = make_q_probe_fn(agent)  # the run's own critic: Q(s, pi(s)) per seed and slot
+    if q_probe is not None:
         scale = float(facts.get("reward_scale") or 1.0)
-
-        def own(state, start_obs, k):
-            critic = agent.base.critic_params(state.base)
-            params = agent.deploy_params(state)
-            keys = jax.random.split(k, n_slots)
-            q = jax.vmap(
-                lambda p, kk: agent.base.q_value(
-                    critic, start_obs, agent.base.act(p, start_obs, kk)
-                )
-            )
-            return q(params, keys).mean(axis=-1)
-
-        keys = jax.random.split(jax.random.fold_in(key, 2), n_seeds)
-        q_own = jax.jit(jax.vmap(own, in_axes=(0, None, 0)))(states, obs[starts], keys)
+        start_obs, start_actions = obs[starts], data[1][starts]
+        q_own, _ = q_probe(states, start_obs, start_actions, jax.random.fold_in(key, 2))
         critic_start = np.asarray(q_own, np.float64) / scale
 
     online = _online_scores(run_dir, step)
