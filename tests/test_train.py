@@ -194,16 +194,15 @@ def test_refuses_to_overwrite_a_run(hopper_random, tmp_path, capsys):
 
 
 def test_bench_prints_one_json_line():
-    # In a fresh process, as a user runs it: `mcep bench` turns the compilation cache off to
-    # time a real compile, and toggling that inside a process that already used the cache
-    # (this test process) once hung XLA's CPU compiler in CI.
+    # In a fresh process, as a user runs it (bench turns the compilation cache off). Its
+    # vmapped init over seeds is what hung in CI before mcep.nets.unbatched_orthogonal.
     import subprocess
     import sys
 
     argv = ["bench", "--algo", "td3bc-mcep", "--steps", "20", "--chunk", "10"]
     argv += ["--transitions", "1000", "--json"]
     done = subprocess.run(
-        [sys.executable, "-m", "mcep.cli", *argv], capture_output=True, text=True, timeout=600
+        [sys.executable, "-m", "mcep.cli", *argv], capture_output=True, text=True, timeout=300
     )
     assert done.returncode == 0, done.stderr
     (line,) = done.stdout.splitlines()

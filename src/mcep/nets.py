@@ -16,7 +16,34 @@ import jax.numpy as jnp
 # The MCEP authors' code initialises every layer, outputs included, orthogonally with gain
 # sqrt(2) and zero bias (REFERENCE.md).
 def default_init(scale: float = 2.0**0.5):
-    return nn.initializers.orthogonal(scale)
+    return unbatched_orthogonal(scale)
+
+
+def unbatched_orthogonal(scale: float):
+    """Flax's orthogonal initializer, with every QR factorisation done on one matrix.
+
+    Under ``vmap`` (several seeds, critic ensembles, stacks of evaluation actors) Flax's
+    initializer issues one batched QR. On CPU, jaxlib 0.10.2's batched LAPACK kernels split the
+    batch over XLA's intra-op thread pool and block until the pieces finish; when independent
+    batched QRs run at once and fill the pool (two threads on a 2-core machine), each waits for
+    work that no free thread can run and the program never finishes. Here a vmapped call becomes
+    a ``lax.map`` over the batch instead, so every QR is unbatched. The values are bitwise those
+    of Flax's initializer, batched or not (tests/test_nets.py).
+    """
+    base = nn.initializers.orthogonal(scale)
+
+    def init(key: jax.Array, shape, dtype=jnp.float32) -> jax.Array:
+        @jax.custom_batching.custom_vmap
+        def one(k):
+            return base(k, shape, dtype)
+
+        @one.def_vmap
+        def _one_at_a_time(axis_size, in_batched, k):
+            return jax.lax.map(one, k), True
+
+        return one(key)
+
+    return init
 
 
 class MLP(nn.Module):
