@@ -34,7 +34,7 @@ def test_default_init_is_flax_orthogonal_bitwise_batched_or_not():
 
 # Several independent vmapped initialisations in one program: with Flax's own orthogonal
 # initializer each is one batched QR, and jaxlib 0.10.2 deadlocks XLA's CPU thread pool on it
-# (every run of this script hung within seconds on a 2-core machine when INIT was Flax's).
+# (with INIT = Flax's initializer this script hung on the 2-core machine, checked by hand).
 HANG_SCRIPT = textwrap.dedent(
     """
     import jax

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import pytest
 
@@ -196,9 +198,6 @@ def test_refuses_to_overwrite_a_run(hopper_random, tmp_path, capsys):
 def test_bench_prints_one_json_line():
     # In a fresh process, as a user runs it (bench turns the compilation cache off). Its
     # vmapped init over seeds is what hung in CI before mcep.nets.unbatched_orthogonal.
-    import subprocess
-    import sys
-
     argv = ["bench", "--algo", "td3bc-mcep", "--steps", "20", "--chunk", "10"]
     argv += ["--transitions", "1000", "--json"]
     done = subprocess.run(
