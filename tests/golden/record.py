@@ -1,0 +1,59 @@
+"""Record the fixed-seed rows that ``tests/test_golden.py`` holds every algorithm to.
+
+Run once, before a refactor that must change no number:
+
+    .venv/bin/python tests/golden/record.py
+
+Each algorithm trains 40 updates on the suite's 3000-row random Hopper-v5 file (two seeds,
+vectorised; two evaluation strengths for X-mcep) and its ``metrics.jsonl`` is stored as
+``tests/golden/<name>.jsonl`` beside the exact command that wrote it.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).parent
+sys.path.insert(0, str(HERE.parent))
+
+# name -> (flags of the command that recorded the rows, at the time they were recorded)
+RUNS: dict[str, list[str]] = {
+    "td3bc-mcep": ["--td3bc.hidden", "16", "16", "--alpha-eval", "5", "10"],
+    "awac-mcep": ["--awac.hidden", "16", "16", "--lambda-eval", "0.3", "0.6"],
+    "dql-mcep": ["--dql.hidden", "16", "16", "--eta-eval", "2", "4"],
+    "iql-mcep": ["--iql.hidden", "16", "16", "--beta-eval", "5", "10"],
+    "eql-mcep": ["--eql.hidden", "16", "16", "--beta-eval", "5", "10"],
+    "crr-mcep": ["--crr.hidden", "16", "16", "--crr-beta-eval", "0.3", "0.6"],
+    "cql": ["--cql.hidden", "16", "16"],
+    "bc": ["--bc.hidden", "16", "16"],
+    "bc-10": ["--bc.hidden", "16", "16", "--bc-top-fraction", "0.2"],
+}
+COMMON = [
+    "--steps", "40", "--seeds", "0", "1", "--log-every", "20", "--eval-every", "40",
+    "--eval-episodes", "1", "--batch-size", "32", "--no-progress",
+]  # fmt: skip
+
+
+def main() -> int:
+    from helpers import write_random_d4rl
+
+    from mcep.cli import main as mcep
+
+    with tempfile.TemporaryDirectory() as tmp:
+        data = write_random_d4rl(Path(tmp) / "hopper-random.hdf5")
+        for name, flags in RUNS.items():
+            out = Path(tmp) / name
+            argv = ["train", "--algo", name, "--dataset", str(data), *COMMON, *flags]
+            assert mcep([*argv, "--out", str(out)]) == 0, name
+            rows = (out / "metrics.jsonl").read_text()
+            header = json.dumps({"recorded_with": ["mcep", *argv[:4], "DATA", *argv[5:]]})
+            (HERE / f"{name}.jsonl").write_text(header + "\n" + rows)
+            print(name, len(rows.splitlines()), "rows")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
