@@ -55,3 +55,11 @@ def write_random_d4rl(path, env_id: str = "Hopper-v5", n: int = 3000, seed: int 
     }
     write_d4rl(path, arrays, {"env_id": env_id})
     return path
+
+
+def train_config(algo: str, dataset, **settings):
+    """A :class:`mcep.config.TrainConfig` from flat settings, as a sweep file or config.json
+    spells them (run options and the algorithm's own fields)."""
+    from mcep.config import from_json
+
+    return from_json({"algo": algo, "dataset": str(dataset), **settings})

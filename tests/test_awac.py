@@ -68,7 +68,7 @@ def sample_np(mean, log_std, key):
 
 @pytest.fixture(scope="module")
 def algo_state():
-    algo = make_awac(AWACConfig(hidden=HIDDEN), lambda_target=1.0)
+    algo = make_awac(AWACConfig(hidden=HIDDEN, lambda_target=1.0))
     return algo, jax.jit(algo.init, static_argnums=1)(jax.random.PRNGKey(3), SPEC)
 
 
@@ -203,24 +203,20 @@ def test_evaluation_policies_start_from_the_target_policy():
 
 
 def test_cli_flags_take_several_strengths():
-    import tyro
+    from mcep.config import from_json, parse_train, to_json
+    from mcep.registry import build_agent, default_config
 
-    from mcep.registry import build_agent
-    from mcep.train import TrainConfig, config_from_json, config_to_json
-
-    cfg = tyro.cli(
-        TrainConfig,
-        args=["--algo", "awac-mcep", "--lambda-eval", "0.3", "0.6", "--awac.actor-lr", "1e-4"],
-    )
-    assert cfg.lambda_eval == (0.3, 0.6) and cfg.awac.actor_lr == 1e-4
-    agent = build_agent(cfg.algo, cfg)
+    argv = ["--dataset", "d.hdf5", "--lambda-eval", "0.3", "0.6", "--actor-lr", "1e-4"]
+    cfg = parse_train("awac-mcep", argv)
+    assert cfg.params.lambda_eval == (0.3, 0.6) and cfg.params.actor_lr == 1e-4
+    agent = build_agent(cfg.algo, cfg.params)
     assert [(s.role, s.strength) for s in agent.slots] == [
         ("target", 1.0),
         ("evaluation", 0.3),
         ("evaluation", 0.6),
     ]
-    assert build_agent("awac-mcep", TrainConfig()).eval_strengths == (0.6,)
-    assert config_from_json(json.loads(json.dumps(config_to_json(cfg)))) == cfg
+    assert build_agent("awac-mcep", default_config("awac-mcep")).eval_strengths == (0.6,)
+    assert from_json(json.loads(json.dumps(to_json(cfg)))) == cfg
 
 
 # ----------------------------------------------------------------------------------------------
@@ -239,26 +235,29 @@ def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
 def test_awac_mcep_trains_evaluates_and_leaves_awac_bitwise_unchanged(
     hopper_random, tmp_path, capsys
 ):
+    from helpers import train_config
+
     from mcep.cli import main
-    from mcep.train import TrainConfig, load_run_config, train
+    from mcep.config import resolve
+    from mcep.rundir import load_run_config
+    from mcep.train import train
 
     common = dict(
-        dataset=str(hopper_random),
         steps=60,
         eval_every=30,
         log_every=30,
         eval_episodes=2,
         batch_size=32,
-        seeds=(0, 1),
+        seeds=[0, 1],
         progress=False,
-        awac=AWACConfig(hidden=(32, 32)),  # the shapes test_train gives TD3BC
+        hidden=[32, 32],  # the shapes test_train gives TD3BC
     )
-    plain = train(TrainConfig(algo="awac", out=str(tmp_path / "awac"), **common))
-    cfg = TrainConfig(
-        algo="awac-mcep", out=str(tmp_path / "mcep"), lambda_eval=(0.3, 0.6), **common
+    plain = train(train_config("awac", hopper_random, out=str(tmp_path / "awac"), **common))
+    cfg = train_config(
+        "awac-mcep", hopper_random, out=str(tmp_path / "mcep"), lambda_eval=[0.3, 0.6], **common
     )
     mcep = train(cfg)
-    assert load_run_config(mcep) == cfg
+    assert load_run_config(mcep) == resolve(cfg, "Hopper-v5", act_dim=3)
 
     a, b = checkpoint_arrays(plain), checkpoint_arrays(mcep)
     base = [k for k in a if ".base" in k]

@@ -11,6 +11,7 @@ init program the CQL run compiles (same config and shapes: the compilation cache
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +21,9 @@ from helpers import mlp_forward
 
 from mcep.algos.base import Batch, Spec
 from mcep.algos.cql import CQLConfig, conservative_gap, make_cql
-from mcep.algos.crr import CRRConfig, crr_weights, make_crr
+from mcep.algos.crr import CRRConfig, CRRMCEPConfig, crr_weights, make_crr
+from mcep.config import RunOptions, TrainConfig
+from mcep.mcep import StricterEvaluationWarning
 
 SPEC = Spec(obs_dim=4, act_dim=1)  # InvertedPendulum-v5
 CQL_CFG = CQLConfig(hidden=(32, 32), critic_lr=1e-3, actor_lr=1e-3)  # the CQL run's config
@@ -113,7 +116,7 @@ def cql_state():
 
 def test_cql_update_matches_hand_computation(cql_state):
     cfg, weight, state = CQL_CFG, 5.0, cql_state
-    algo = make_cql(cfg, min_q_weight=weight)
+    algo = make_cql(replace(cfg, min_q_weight=weight))
     batch = tiny_batch()
     key = jax.random.PRNGKey(11)
     s1, m = jax.jit(algo.update)(state, batch, key, jnp.int32(0))
@@ -166,14 +169,13 @@ def test_cql_update_matches_hand_computation(cql_state):
 
 def test_cql_has_no_mcep_variant():
     from mcep.errors import UserError
-    from mcep.registry import algorithm_names, build_agent
-    from mcep.train import TrainConfig
+    from mcep.registry import algorithm_names, build_agent, entry
 
     assert "cql" in algorithm_names() and "cql-mcep" not in algorithm_names()
     assert "crr-mcep" in algorithm_names()
     with pytest.raises(UserError, match="cql has no MCEP variant"):
-        build_agent("cql-mcep", TrainConfig())
-    agent = build_agent("cql", TrainConfig(cql_min_q_weight=2.0))
+        entry("cql-mcep")
+    agent = build_agent("cql", CQLConfig(min_q_weight=2.0))
     assert agent.base.target_strength == 2.0 and agent.base.strength_name == "min_q_weight"
 
 
@@ -182,22 +184,18 @@ def test_cql_has_no_mcep_variant():
 
 
 def test_crr_strength_flags_and_defaults():
-    import tyro
+    from mcep.config import parse_train
+    from mcep.registry import build_agent, default_config
 
-    from mcep.registry import build_agent
-    from mcep.train import TrainConfig
-
-    cfg = tyro.cli(
-        TrainConfig,
-        args=["--algo", "crr-mcep", "--crr-beta-target", "2", "--crr-beta-eval", "0.3", "1"],
-    )
-    agent = build_agent(cfg.algo, cfg)
+    argv = ["--dataset", "d.hdf5", "--beta-target", "2", "--beta-eval", "0.3", "1"]
+    cfg = parse_train("crr-mcep", argv)
+    agent = build_agent(cfg.algo, cfg.params)
     assert [(s.role, s.strength) for s in agent.slots] == [
         ("target", 2.0),
         ("evaluation", 0.3),
         ("evaluation", 1.0),
     ]
-    default = build_agent("crr-mcep", TrainConfig())
+    default = build_agent("crr-mcep", default_config("crr-mcep"))
     assert default.base.target_strength == 1.0 and default.eval_strengths == (0.6,)
     assert default.base.strength_name == "beta" and default.base.sample is not None
 
@@ -279,17 +277,14 @@ def common_config(dataset, steps, **kw):
 
 @pytest.mark.slow
 def test_cql_pushes_down_out_of_distribution_actions(tmp_path):
-    from mcep.evaluate import load_latest
-    from mcep.train import TrainConfig, train
+    from mcep.rundir import load_latest
+    from mcep.train import train
 
     rng = np.random.default_rng(0)
     data_actions = np.clip(-0.5 + 0.1 * rng.standard_normal(1000), -1, 1)
     dataset = write_one_step_d4rl(tmp_path / "narrow.hdf5", data_actions, np.zeros(1000))
     cfg = TrainConfig(
-        algo="cql",
-        out=str(tmp_path / "cql"),
-        cql=CQL_CFG,
-        **common_config(dataset, 300),
+        "cql", RunOptions(out=str(tmp_path / "cql"), **common_config(dataset, 300)), CQL_CFG
     )
     run = train(cfg)
     rows = train_rows(run)
@@ -320,8 +315,8 @@ def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
 
 @pytest.mark.slow
 def test_crr_moves_towards_the_best_action_and_mcep_leaves_crr_bitwise_unchanged(tmp_path):
-    from mcep.evaluate import load_latest
-    from mcep.train import TrainConfig, train
+    from mcep.rundir import load_latest
+    from mcep.train import train
 
     # A bandit: uniform data actions, reward -(a - 0.5)^2, best action 0.5; BC would give ~0.
     rng = np.random.default_rng(1)
@@ -329,14 +324,17 @@ def test_crr_moves_towards_the_best_action_and_mcep_leaves_crr_bitwise_unchanged
     dataset = write_one_step_d4rl(
         tmp_path / "bandit.hdf5", data_actions, -((data_actions - 0.5) ** 2)
     )
-    common = common_config(
-        dataset, 1000, crr=CRRConfig(hidden=(32, 32), critic_lr=1e-3, actor_lr=1e-3)
+    common = common_config(dataset, 1000)
+    crr = dict(hidden=(32, 32), critic_lr=1e-3, actor_lr=1e-3)
+    plain = train(
+        TrainConfig("crr", RunOptions(out=str(tmp_path / "crr"), **common), CRRConfig(**crr))
     )
-    plain = train(TrainConfig(algo="crr", out=str(tmp_path / "crr"), **common))
     # Evaluation policies: a milder beta, and beta = 1e6, i.e. weights ~1: plain BC.
-    mcep = train(
-        TrainConfig(algo="crr-mcep", out=str(tmp_path / "mcep"), crr_beta_eval=(0.1, 1e6), **common)
-    )
+    mcep_cfg = CRRMCEPConfig(**crr, beta_eval=(0.1, 1e6))
+    with pytest.warns(StricterEvaluationWarning, match="beta 1e[+]06 constrains more"):
+        mcep = train(
+            TrainConfig("crr-mcep", RunOptions(out=str(tmp_path / "mcep"), **common), mcep_cfg)
+        )
 
     a, b = checkpoint_arrays(plain), checkpoint_arrays(mcep)
     base = [k for k in a if ".base" in k]

@@ -4,6 +4,7 @@ on tiny tasks, the MCEP plug-in identity, and a short run through the real loop.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
@@ -15,12 +16,12 @@ from mcep.algos.base import Batch, Spec
 from mcep.algos.bc import BCConfig, make_bc
 from mcep.algos.eql import EQLConfig, gumbel_rescale_loss, huber_loss, make_eql
 from mcep.algos.iql import IQLConfig, awr_weights, expectile_loss, make_iql
+from mcep.config import parse_train
 from mcep.data import Dataset
 from mcep.data.filters import episode_ends, top_fraction_episodes
 from mcep.errors import UserError
 from mcep.mcep import with_mcep
-from mcep.registry import algorithm_names, build_agent
-from mcep.train import TrainConfig
+from mcep.registry import algorithm_names, build_agent, default_config, entry
 
 relu = lambda h: np.maximum(h, 0.0)  # noqa: E731
 SPEC = Spec(obs_dim=3, act_dim=2)
@@ -149,12 +150,12 @@ def gaussian_log_prob_np(mean, log_std, a):
 @pytest.mark.parametrize("which", ["iql", "eql"])
 def test_one_update_matches_hand_computation(which):
     if which == "iql":
-        algo = make_iql(IQLConfig(hidden=HIDDEN), beta_target=3.0, run_steps=10)
+        algo = make_iql(IQLConfig(hidden=HIDDEN, beta_target=3.0, decay_steps=10))
         v_obj = lambda d: np.where(d > 0, 0.7, 0.3) * d**2  # noqa: E731
         td_obj = lambda x: x**2  # noqa: E731
         layer_norm = False
     else:
-        algo = make_eql(EQLConfig(hidden=HIDDEN, huber_delta=0.5), beta_target=3.0, run_steps=10)
+        algo = make_eql(EQLConfig(hidden=HIDDEN, huber_delta=0.5, beta_target=3.0, decay_steps=10))
         v_obj = lambda d: gumbel_np(d, 2.0, 7.0)  # noqa: E731
         td_obj = lambda x: np.where(abs(x) <= 0.5, 0.5 * x**2, 0.5 * (abs(x) - 0.25))  # noqa: E731
         layer_norm = True
@@ -216,12 +217,16 @@ def test_actor_lr_follows_the_cosine_decay():
     second, _ = opt.update(grads, state, params)
     assert float(first["w"]) == pytest.approx(-1.0, rel=1e-4)  # Adam's first step is -lr
     assert float(second["w"]) == pytest.approx(-(1 + np.cos(np.pi / 4)) / 2, rel=1e-4)
+    from mcep.algos.base import RunFacts
     from mcep.algos.iql import resolve_decay_steps
 
-    # The decay spans the run (--steps) unless given; off means a constant lr.
-    assert resolve_decay_steps(True, None, 123) == 123
-    assert resolve_decay_steps(True, 50, 123) == 50
-    assert resolve_decay_steps(False, 50, 123) is None
+    # The decay spans the run (--steps) unless given, resolved into the config; off means a
+    # constant lr.
+    facts = RunFacts("d.hdf5", steps=123, act_dim=3)
+    assert IQLConfig().resolved(facts).decay_steps == 123
+    assert IQLConfig(decay_steps=50).resolved(facts).decay_steps == 50
+    assert resolve_decay_steps(True, 50) == 50
+    assert resolve_decay_steps(False, 50) is None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -299,27 +304,23 @@ def test_registry_names_and_bc_refuses_mcep():
     assert "bc-mcep" not in names and "bc-10-mcep" not in names
     for name in ("bc-mcep", "bc-10-mcep"):
         with pytest.raises(UserError, match="no MCEP variant") as err:
-            build_agent(name, TrainConfig())
+            entry(name)
         assert "\n" not in str(err.value)
-    bc = build_agent("bc", TrainConfig()).base
+    bc = build_agent("bc", default_config("bc")).base
     assert not bc.supports_mcep and bc.q_value is None and bc.critic_params is None
     assert bc.uses_state_normalization and not bc.scales_rewards
 
 
 def test_strength_flags_and_defaults():
-    import tyro
-
-    cfg = tyro.cli(
-        TrainConfig,
-        args=["--algo", "eql-mcep", "--beta-target", "2", "--beta-eval", "5", "20"],
-    )
-    agent = build_agent(cfg.algo, cfg)
+    argv = ["--dataset", "d.hdf5", "--beta-target", "2", "--beta-eval", "5", "20"]
+    cfg = parse_train("eql-mcep", argv)
+    agent = build_agent(cfg.algo, cfg.params)
     assert [(s.role, s.strength) for s in agent.slots] == [
         ("target", 2.0),
         ("evaluation", 5.0),
         ("evaluation", 20.0),
     ]
-    iql = build_agent("iql-mcep", TrainConfig())
+    iql = build_agent("iql-mcep", default_config("iql-mcep"))
     assert iql.base.strength_name == "beta" and iql.base.scales_rewards
     assert [s.strength for s in iql.slots] == [3.0, 10.0]
 
@@ -364,7 +365,7 @@ def bandit_runs():
     """(data, {name: (agent, compiled run, final state, per-step metrics)})."""
     data = bandit_data()
     out = {}
-    base = make_iql(IQL_TINY, run_steps=STEPS)
+    base = make_iql(replace(IQL_TINY, decay_steps=STEPS))
     bc = make_bc(BCConfig(hidden=HIDDEN, actor_lr=LR))
     for name, agent in [
         ("iql", with_mcep(base)),
@@ -455,7 +456,6 @@ def test_train_iql_end_to_end(hopper_random, tmp_path, capsys):
     out = tmp_path / "iql"
     args = [
         "train",
-        "--algo",
         "iql",
         "--dataset",
         str(hopper_random),
@@ -469,7 +469,7 @@ def test_train_iql_end_to_end(hopper_random, tmp_path, capsys):
         "2",
         "--batch-size",
         "32",
-        "--iql.hidden",
+        "--hidden",
         "32",
         "32",
         "--no-progress",
@@ -495,15 +495,17 @@ def test_train_iql_end_to_end(hopper_random, tmp_path, capsys):
     ret = load_dataset(str(hopper_random)).episode_returns
     facts = json.loads((out / "run.json").read_text())
     assert facts["reward_scale"] == pytest.approx(1000.0 / (ret.max() - ret.min()))
-    assert json.loads((out / "config.json").read_text())["iql"]["expectile"] == 0.7
+    assert json.loads((out / "config.json").read_text())["expectile"] == 0.7
 
 
 def test_bc10_trains_on_its_top_episodes_only(hopper_random):
+    from helpers import train_config
+
     from mcep.data import load_dataset
     from mcep.train import Run
 
     full = load_dataset(str(hopper_random))
-    run = Run(TrainConfig(algo="bc-10", dataset=str(hopper_random), bc_top_fraction=0.2))
+    run = Run(train_config("bc-10", hopper_random, top_fraction=0.2))
     kept = run.dataset
     n_before = len(episode_ends(full).nonzero()[0])
     assert kept.num_episodes == max(1, int(0.2 * n_before))
@@ -514,5 +516,5 @@ def test_bc10_trains_on_its_top_episodes_only(hopper_random):
     # The state statistics are the kept subset's own.
     np.testing.assert_allclose(run.prepared.obs_mean, kept.observations.mean(0), rtol=1e-5)
     assert len(run.prepared.arrays[0]) == len(kept) < len(full)
-    with pytest.raises(UserError, match="--bc-top-fraction"):
-        Run(TrainConfig(algo="bc-10", dataset=str(hopper_random), bc_top_fraction=0.0))
+    with pytest.raises(UserError, match="--top-fraction"):
+        train_config("bc-10", hopper_random, top_fraction=0.0)

@@ -69,22 +69,23 @@ def jax_key(i):
 
 
 def test_mcep_choose_on_a_tiny_run(hopper_random, tmp_path, capsys):
-    from mcep.algos.td3bc import TD3BCConfig
-    from mcep.cli import main
-    from mcep.train import TrainConfig, train
+    from helpers import train_config
 
-    cfg = TrainConfig(
-        algo="td3bc-mcep",
-        dataset=str(hopper_random),
+    from mcep.cli import main
+    from mcep.train import train
+
+    cfg = train_config(
+        "td3bc-mcep",
+        hopper_random,
         env="Hopper-v5",
-        seeds=(0, 1),
+        seeds=[0, 1],
         steps=20,
         eval_every=20,
         log_every=20,
         eval_episodes=2,
         batch_size=16,
-        alpha_eval=(10.0, 40.0),
-        td3bc=TD3BCConfig(hidden=(8,)),
+        alpha_eval=[10.0, 40.0],
+        hidden=[8],
         progress=False,
         out=str(tmp_path / "run"),
     )

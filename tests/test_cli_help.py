@@ -1,7 +1,5 @@
 """`--help` reads as flowing text and names every algorithm the registry builds."""
 
-import re
-
 from mcep.cli import _tidy_tyro_help, main
 
 
@@ -15,14 +13,11 @@ def test_continuation_lines_of_field_docstrings_are_joined():
     assert _strings.remove_single_line_breaks("a\n\n    b") == "a\n\nb"
 
 
-def test_train_help_lists_every_base_algorithm(capsys):
-    from mcep.registry import BASES
+def test_train_help_lists_every_algorithm(capsys):
+    from mcep.registry import entries
 
-    try:
-        main(["train", "--help"])
-    except SystemExit as e:
-        assert e.code == 0
-    text = re.sub(r"[│\s]+", " ", capsys.readouterr().out)
-    algo_help = text.split("--algo STR", 1)[1].split("(default: td3bc-mcep)", 1)[0]
-    for base in BASES:
-        assert re.search(rf"\b{re.escape(base)}\b", algo_help), base
+    assert main(["train", "--help"]) == 0
+    text = capsys.readouterr().out.split("algorithms", 1)[1]
+    listed = [ln.split()[0] for ln in text.splitlines()[1:] if ln.startswith("  ")]
+    assert listed == list(entries())
+    assert {"td3bc", "td3bc-mcep", "cql", "bc-10"} <= set(listed) and "cql-mcep" not in listed

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
@@ -92,7 +93,7 @@ def eps_apply(params, x, t, obs):
 
 @pytest.fixture(scope="module")
 def algo_state():
-    algo = make_dql(CFG, eta_target=1.0)
+    algo = make_dql(replace(CFG, eta_target=1.0))
     return algo, jax.jit(algo.init, static_argnums=1)(jax.random.PRNGKey(3), SPEC)
 
 
@@ -262,18 +263,19 @@ def test_action_selection(algo_state, selection):
 
 
 def test_grad_norm_per_task():
-    from mcep.registry import build_agent
-    from mcep.train import TrainConfig
+    from helpers import train_config
+
+    from mcep.config import resolve
+    from mcep.registry import build_agent, default_config
 
     assert grad_norm_for("data/hopper-medium-replay-v2.hdf5") == 4.0
     assert grad_norm_for("walker2d_medium_v2.hdf5") == 1.0
     assert grad_norm_for("mujoco/halfcheetah/medium-expert-v0") == 7.0
     assert grad_norm_for("pendulum.hdf5") == 1.0
-    agent = build_agent(
-        "dql-mcep", TrainConfig(dataset="hopper-medium-v2.hdf5", eta_eval=(2.0, 3.0))
-    )
+    cfg = train_config("dql-mcep", "hopper-medium-v2.hdf5", eta_eval=[2.0, 3.0])
+    agent = build_agent("dql-mcep", resolve(cfg, "Hopper-v5", act_dim=3).params)
     assert agent.base.config.grad_norm == 9.0 and agent.eval_strengths == (2.0, 3.0)
-    assert build_agent("dql-mcep", TrainConfig()).eval_strengths == (2.5,)
+    assert build_agent("dql-mcep", default_config("dql-mcep")).eval_strengths == (2.5,)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -292,25 +294,33 @@ def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
 def test_dql_mcep_trains_evaluates_and_leaves_dql_bitwise_unchanged(
     hopper_random, tmp_path, capsys
 ):
+    from helpers import train_config
+
     from mcep.cli import main
-    from mcep.train import TrainConfig, load_run_config, train
+    from mcep.config import resolve
+    from mcep.rundir import load_run_config
+    from mcep.train import train
 
     common = dict(
-        dataset=str(hopper_random),
         steps=40,
         eval_every=20,
         log_every=20,
         eval_episodes=2,
         batch_size=16,
-        seeds=(0, 1),
+        seeds=[0, 1],
         progress=False,
         # EMA from step 10 every 5 so that it moves within the run.
-        dql=DQLConfig(hidden=HIDDEN, t_dim=T_DIM, ema_start=10, eval_candidates=5),
+        hidden=list(HIDDEN),
+        t_dim=T_DIM,
+        ema_start=10,
+        eval_candidates=5,
     )
-    plain = train(TrainConfig(algo="dql", out=str(tmp_path / "dql"), **common))
-    cfg = TrainConfig(algo="dql-mcep", out=str(tmp_path / "mcep"), eta_eval=(2.5, 5.0), **common)
+    plain = train(train_config("dql", hopper_random, out=str(tmp_path / "dql"), **common))
+    cfg = train_config(
+        "dql-mcep", hopper_random, out=str(tmp_path / "mcep"), eta_eval=[2.5, 5.0], **common
+    )
     mcep = train(cfg)
-    assert load_run_config(mcep) == cfg
+    assert load_run_config(mcep) == resolve(cfg, "Hopper-v5", act_dim=3)
 
     a, b = checkpoint_arrays(plain), checkpoint_arrays(mcep)
     base = [k for k in a if ".base" in k]

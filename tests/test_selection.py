@@ -223,20 +223,22 @@ def test_argmax_corrects_a_wrong_actor_toward_the_critics_best_action():
 
 
 def test_mcep_evaluate_select_flags(hopper_random, tmp_path, capsys):
-    from mcep.cli import main
-    from mcep.train import TrainConfig, train
+    from helpers import train_config
 
-    cfg = TrainConfig(
-        algo="td3bc-mcep",
-        dataset=str(hopper_random),
+    from mcep.cli import main
+    from mcep.train import train
+
+    cfg = train_config(
+        "td3bc-mcep",
+        hopper_random,
         env="Hopper-v5",
         steps=20,
         eval_every=20,
         log_every=20,
         eval_episodes=2,
         batch_size=16,
-        alpha_eval=(10.0,),
-        td3bc=TD3BCConfig(hidden=(8,)),
+        alpha_eval=[10.0],
+        hidden=[8],
         progress=False,
         out=str(tmp_path / "run"),
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shlex
@@ -31,9 +32,8 @@ eval_episodes = 2
 batch_size = 16
 alpha_eval = [10.0]
 progress = false
-{extra}
-[train.td3bc]
 hidden = [8]
+{extra}
 
 [grid]
 {grid}
@@ -46,22 +46,21 @@ def test_jobs_names_order_and_shards(tmp_path):
     spec = write_spec(
         tmp_path / "s.toml",
         "data/x.hdf5",
-        grid='seed = [0, 1]\nalpha_target = [2.5, 5.0]\n"td3bc.policy_noise" = [0.1, 0.2]',
+        grid="seeds = [[0], [1]]\nalpha_target = [2.5, 5.0]\npolicy_noise = [0.1, 0.2]",
     )
     out, jobs = load_sweep(spec)
     assert out == tmp_path / "sweep"
     assert len(jobs) == 8
     first, last = jobs[0], jobs[-1]
-    assert first.name == "seed=0__alpha_target=2.5__policy_noise=0.1"
-    assert last.name == "seed=1__alpha_target=5__policy_noise=0.2"
-    assert (last.config.seed, last.config.alpha_target, last.config.td3bc.policy_noise) == (
-        1,
-        5.0,
-        0.2,
+    assert first.name == "seeds=0__alpha_target=2.5__policy_noise=0.1"
+    assert last.name == "seeds=1__alpha_target=5__policy_noise=0.2"
+    p = last.config.params
+    assert (last.config.run.seeds, p.alpha_target, p.policy_noise) == ((1,), 5.0, 0.2)
+    # Fixed settings reach every job; tuples stay tuples.
+    assert all(
+        j.config.params.hidden == (8,) and j.config.params.alpha_eval == (10.0,) for j in jobs
     )
-    # Fixed settings reach every job, nested ones too; tuples stay tuples.
-    assert all(j.config.td3bc.hidden == (8,) and j.config.alpha_eval == (10.0,) for j in jobs)
-    assert all(j.config.out == str(out / j.name) for j in jobs)
+    assert all(j.config.run.out == str(out / j.name) for j in jobs)
     assert [j.index for j in jobs if in_shard(j, parse_shard("2/3"))] == [1, 4, 7]
     assert sorted(j.index for k in (1, 2, 3) for j in jobs if in_shard(j, (k, 3))) == list(range(8))
 
@@ -72,12 +71,13 @@ def test_jobs_names_order_and_shards(tmp_path):
         (
             "alpha_targt = [1.0]",
             "",
-            "'alpha_targt' is not an mcep train setting; did you mean 'alpha_target'",
+            "'alpha_targt' is not a setting of td3bc-mcep; did you mean 'alpha_target'",
         ),
         ("alpha_target = 2.5", "", "'alpha_target' must be a non-empty list"),
         ("alpha_target = [2.5, 2.5]", "", "lists a value twice"),
-        ("alpha_target = [2.5]", "stepz = 3", "'stepz' is not an mcep train setting"),
-        ('"td3bc.nope" = [1]', "", "[grid].td3bc: 'nope' is not an mcep train setting"),
+        ("alpha_target = [2.5]", "stepz = 3", "'stepz' is not a setting of td3bc-mcep"),
+        ("lambda_eval = [[0.5]]", "", "'lambda_eval' is not a setting of td3bc-mcep"),
+        ('algo = ["td3bc"]', "", "'alpha_eval' is not a setting of td3bc"),
     ],
 )
 def test_bad_sweep_files_give_one_line_errors(tmp_path, grid, extra, message):
@@ -97,17 +97,16 @@ def test_bad_shard_and_missing_file(tmp_path):
 
 
 def test_commands_parse_back_to_the_same_config(tmp_path):
-    import tyro
-
-    from mcep.train import TrainConfig
+    from mcep.config import parse_train
 
     spec = write_spec(tmp_path / "s.toml", "data/x.hdf5", grid="seeds = [[0, 1], [2]]")
     _, jobs = load_sweep(spec)
     for job in jobs:
         argv = shlex.split(train_command(job))
-        assert argv[:2] == ["mcep", "train"]
-        parsed = tyro.cli(TrainConfig, args=argv[2:])
-        assert parsed == job.config.__class__(**{**job.config.__dict__, "progress": True})
+        assert argv[:3] == ["mcep", "train", "td3bc-mcep"]
+        parsed = parse_train(argv[2], argv[3:])
+        run = dataclasses.replace(job.config.run, progress=True)
+        assert parsed == dataclasses.replace(job.config, run=run)
 
 
 def run(capsys, *args):
@@ -148,8 +147,9 @@ def test_shards_skip_resume_extend_locks_and_report(hopper_random, tmp_path, cap
     spec = write_spec(tmp_path / "s.toml", hopper_random, steps=30)
     assert run(capsys, spec).count("trained to step 30 (from step 20)") == 2
     _, longer = load_sweep(spec)
+    cfg = longer[1].config
     fresh = train(
-        longer[1].config.__class__(**{**longer[1].config.__dict__, "out": str(tmp_path / "fresh")})
+        dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, out=str(tmp_path / "f")))
     )
     got = (tmp_path / "sweep" / jobs[1].name / "metrics.jsonl").read_text()
     assert got == (fresh / "metrics.jsonl").read_text()
@@ -203,7 +203,8 @@ alpha_eval = [[5.0, 20.0]]
         "algo=td3bc-mcep",
     ]
     assert [j.index for j in jobs] == [0, 1, 2]
-    assert jobs[2].config.alpha_eval == (5.0, 20.0) and jobs[2].config.alpha_target is None
+    assert jobs[2].config.params.alpha_eval == (5.0, 20.0)
+    assert jobs[2].config.params.alpha_target == 2.5  # the default, resolved when built
 
 
 def test_every_committed_sweep_file_loads():
@@ -213,5 +214,5 @@ def test_every_committed_sweep_file_loads():
     assert files
     for f in files:
         out, jobs = load_sweep(f)
-        assert jobs and str(out).startswith("runs/sweeps/")
-        assert all(Path(j.config.dataset).name.endswith("-v5.hdf5") for j in jobs)
+        assert jobs and str(out).startswith("runs/")
+        assert all(Path(j.config.run.dataset).name.endswith("-v5.hdf5") for j in jobs)

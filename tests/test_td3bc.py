@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,8 +12,8 @@ from helpers import mlp_forward, synthetic_arrays
 
 from mcep.algos.base import Batch, Spec
 from mcep.algos.td3bc import TD3BCConfig, make_td3bc
+from mcep.engine import make_chunk_fn
 from mcep.mcep import with_mcep
-from mcep.train import make_chunk_fn
 
 jax.config.update("jax_enable_x64", False)
 
@@ -36,7 +38,7 @@ def critic_np(params, i, obs, act):
 @pytest.fixture
 def algo_state():
     cfg = TD3BCConfig(hidden=(4, 4), policy_noise=0.0)
-    algo = make_td3bc(cfg, alpha_target=2.5)
+    algo = make_td3bc(replace(cfg, alpha_target=2.5))
     state = algo.init(jax.random.PRNGKey(3), SPEC)
     return cfg, algo, state
 

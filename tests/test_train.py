@@ -10,7 +10,7 @@ import pytest
 
 from mcep.cli import main
 
-TINY = ["--td3bc.hidden", "32", "32", "--batch-size", "64", "--no-progress"]
+TINY = ["--hidden", "32", "32", "--batch-size", "64", "--no-progress"]
 
 
 def run_cli(args, capsys):
@@ -27,7 +27,6 @@ def test_train_then_evaluate_hopper(hopper_random, tmp_path, capsys):
     out = tmp_path / "run"
     args = [
         "train",
-        "--algo",
         "td3bc-mcep",
         "--dataset",
         str(hopper_random),
@@ -82,8 +81,8 @@ def test_train_then_evaluate_hopper(hopper_random, tmp_path, capsys):
     import numpy as np
 
     from mcep.data import load_dataset
-    from mcep.evaluate import load_latest
-    from mcep.train import q_probe_rows
+    from mcep.policy_eval import q_probe_rows
+    from mcep.rundir import load_latest
 
     _, _, agent, states, obs_mean, obs_std, step = load_latest(out)
     assert step == 400
@@ -133,7 +132,6 @@ def test_train_then_evaluate_hopper(hopper_random, tmp_path, capsys):
 def test_resume_is_exact(hopper_random, tmp_path, capsys):
     common = [
         "train",
-        "--algo",
         "td3bc-mcep",
         "--dataset",
         str(hopper_random),
@@ -168,7 +166,9 @@ def test_resume_is_exact(hopper_random, tmp_path, capsys):
     "extra, message",
     [
         (["--dataset", "/nonexistent/file.hdf5"], "/nonexistent/file.hdf5"),
-        (["--algo", "nope"], "unknown algorithm 'nope'"),
+        (["--alpha-eval", "5", "--lambda-eval", "0.5"], "--lambda-eval does not apply to td3bc"),
+        (["--alpha-eval", "0"], "--alpha-eval 0: constraint strengths must be positive"),
+        (["--eval-episodes", "0"], "--eval-episodes must be positive"),
         (["--steps", "0"], "--steps must be positive"),
         (["--env", "InvertedPendulum-v5"], "expects 4/1"),
         (["--seeds", "1", "1"], "seeds must differ"),
@@ -177,8 +177,8 @@ def test_resume_is_exact(hopper_random, tmp_path, capsys):
 )
 def test_bad_input_is_one_line_and_writes_nothing(hopper_random, tmp_path, capsys, extra, message):
     out = tmp_path / "run"
-    args = ["train", "--dataset", str(hopper_random), "--steps", "10", "--out", str(out), *TINY]
-    code, _, err = run_cli([*args, *extra], capsys)
+    args = ["--dataset", str(hopper_random), "--steps", "10", "--out", str(out), *TINY]
+    code, _, err = run_cli(["train", "td3bc-mcep", *args, *extra], capsys)
     assert code == 2
     assert err.count("\n") == 1 and err.startswith("mcep: error:") and message in err
     assert not out.exists()
@@ -188,7 +188,8 @@ def test_refuses_to_overwrite_a_run(hopper_random, tmp_path, capsys):
     out = tmp_path / "run"
     out.mkdir()
     (out / "metrics.jsonl").write_text('{"step": 1, "seed": 0}\n')
-    args = ["train", "--dataset", str(hopper_random), "--steps", "50", "--out", str(out), *TINY]
+    args = ["train", "td3bc", "--dataset", str(hopper_random), "--steps", "50", "--out", str(out)]
+    args += TINY
     code, _, err = run_cli(args, capsys)
     assert code == 2 and "--resume" in err
     assert (out / "metrics.jsonl").read_text() == '{"step": 1, "seed": 0}\n'

@@ -1,3 +1,3 @@
 """mcep: offline RL with Mildly Constrained Evaluation Policies, in JAX."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

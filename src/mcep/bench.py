@@ -58,7 +58,7 @@ def measure(agent, cfg: BenchConfig) -> dict:
     import jax
 
     from mcep.algos.base import Spec
-    from mcep.train import make_chunk_fn
+    from mcep.engine import make_chunk_fn
 
     # compile_s must be a real compile, not a hit in the on-disk cache.
     jax.config.update("jax_enable_compilation_cache", False)
@@ -95,10 +95,9 @@ def measure(agent, cfg: BenchConfig) -> dict:
 
 def build(cfg: BenchConfig):
     from mcep.mcep import with_mcep
-    from mcep.registry import build_agent
-    from mcep.train import TrainConfig
+    from mcep.registry import build_agent, default_config
 
-    agent = build_agent(cfg.algo, TrainConfig(algo=cfg.algo))
+    agent = build_agent(cfg.algo, default_config(cfg.algo))
     if agent.num_eval and cfg.num_eval != agent.num_eval:
         # Several evaluation policies: the default strength, then doublings of it.
         first = agent.eval_strengths[0]

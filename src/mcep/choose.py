@@ -157,7 +157,7 @@ def fit_fqe(
     import jax
     import jax.numpy as jnp
 
-    from mcep.algos.base import Batch
+    from mcep.engine import fixed_length_chunk, sample_batch
 
     if cfg.steps <= 0 or cfg.batch_size <= 0:
         raise UserError(
@@ -174,27 +174,13 @@ def fit_fqe(
     arrays = tuple(jnp.asarray(x) for x in data)
     length = min(CHUNK, cfg.steps)
 
-    def body(carry, step):
-        states, arrays, end = carry
+    def step_fn(states, arrays, step):
         k_idx, k_act = jax.random.split(jax.random.fold_in(k_run, step))
-        idx = jax.random.randint(k_idx, (cfg.batch_size,), 0, arrays[0].shape[0])
-        batch = Batch(*(x[idx] for x in arrays))
+        batch = sample_batch(k_idx, arrays, cfg.batch_size)
         keys = jax.random.split(k_act, m)
+        return jax.vmap(update, in_axes=(0, 0, None, 0))(states, policies, batch, keys)
 
-        def run(states):
-            return jax.vmap(update, in_axes=(0, 0, None, 0))(states, policies, batch, keys)
-
-        def skip(states):
-            return states, jnp.zeros((m,), jnp.float32)
-
-        states, loss = jax.lax.cond(step < end, run, skip, states)
-        return (states, arrays, end), loss
-
-    @jax.jit
-    def chunk(states, arrays, start, end):
-        steps = start + jnp.arange(length, dtype=jnp.int32)
-        (states, *_), losses = jax.lax.scan(body, (states, arrays, end), steps)
-        return states, losses
+    chunk = jax.jit(fixed_length_chunk(step_fn, length))
 
     from tqdm import tqdm
 
@@ -319,18 +305,17 @@ def choose(args: ChooseConfig) -> dict:
     import jax
 
     from mcep.data import load_dataset
-    from mcep.evaluate import load_latest
+    from mcep.engine import transition_arrays
+    from mcep.policy_eval import make_q_probe_fn
     from mcep.report import mean_stderr
-    from mcep.train import make_q_probe_fn
+    from mcep.rundir import load_latest
 
     run_dir = Path(args.run)
     cfg, facts, agent, states, obs_mean, obs_std, step = load_latest(run_dir)
-    if not cfg.dataset:
-        raise UserError(f"{run_dir}/config.json names no dataset to evaluate on")
-    dataset = load_dataset(cfg.dataset)
+    dataset = load_dataset(cfg.run.dataset)
     if (dataset.obs_dim, dataset.act_dim) != (facts["obs_dim"], facts["act_dim"]):
         raise UserError(
-            f"{cfg.dataset}: observations/actions are {dataset.obs_dim}/{dataset.act_dim}-"
+            f"{cfg.run.dataset}: observations/actions are {dataset.obs_dim}/{dataset.act_dim}-"
             f"dimensional but the run was trained on {facts['obs_dim']}/{facts['act_dim']}"
         )
     discount = args.fqe.discount
@@ -341,20 +326,12 @@ def choose(args: ChooseConfig) -> dict:
 
     # The policies act on standardised observations (the checkpoint's statistics); rewards
     # stay in environment units, so values are comparable across runs.
-    mean, std = np.asarray(obs_mean), np.asarray(obs_std)
-    obs = ((dataset.observations - mean) / std).astype(np.float32)
-    next_obs = ((dataset.next_observations - mean) / std).astype(np.float32)
-    data = (
-        obs,
-        dataset.actions.astype(np.float32),
-        dataset.rewards.astype(np.float32),
-        next_obs,
-        dataset.dones.astype(np.float32),
-    )
+    data = transition_arrays(dataset, np.asarray(obs_mean), np.asarray(obs_std))
+    obs = data[0]
     starts = episode_start_rows(dataset.observations, dataset.next_observations, dataset.dones)
 
     slots = agent.slots
-    n_seeds, n_slots = len(cfg.seed_list), len(slots)
+    n_seeds, n_slots = len(cfg.run.seeds), len(slots)
     deploy = jax.vmap(agent.deploy_params)(states)  # (S, P, ...)
     flat = jax.tree.map(lambda x: x.reshape((n_seeds * n_slots, *x.shape[2:])), deploy)
     key = jax.random.PRNGKey(args.seed)
@@ -387,7 +364,7 @@ def choose(args: ChooseConfig) -> dict:
     policies = []
     for j, slot in enumerate(slots):
         fqe_mean, fqe_se = mean_stderr(v_start[:, j])
-        rows = [online.get((s, slot.role, slot.strength)) for s in cfg.seed_list]
+        rows = [online.get((s, slot.role, slot.strength)) for s in cfg.run.seeds]
         if all(r is not None for r in rows):
             key_name = "normalized_score" if ref else "return_mean"
             score = mean_stderr([r[key_name] for r in rows])
@@ -429,9 +406,9 @@ def choose(args: ChooseConfig) -> dict:
         "run": str(run_dir),
         "algo": cfg.algo,
         "env_id": facts["env_id"],
-        "dataset": cfg.dataset,
+        "dataset": cfg.run.dataset,
         "checkpoint_step": step,
-        "seeds": list(cfg.seed_list),
+        "seeds": list(cfg.run.seeds),
         "strength_name": agent.base.strength_name,
         "criterion": "highest FQE value at the dataset's episode-start states (mean over seeds) "
         "among the policies whose FQE estimate converged (|drift| <= max_drift)",

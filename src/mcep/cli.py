@@ -73,6 +73,23 @@ def _tidy_tyro_help() -> None:
     _strings.remove_single_line_breaks = tidy
 
 
+def _short_warnings() -> None:
+    """mcep's own warnings as one line each, ``mcep: warning: ...``."""
+    import warnings
+
+    from mcep.errors import McepWarning
+
+    plain = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, McepWarning):
+            print(f"mcep: warning: {message}", file=file or sys.stderr)
+        else:
+            plain(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
@@ -99,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage(), file=sys.stderr)
         return 2
     _tidy_tyro_help()
+    _short_warnings()
     try:
         func = getattr(importlib.import_module(module_name), func_name)
         return int(func(rest) or 0)

@@ -68,8 +68,10 @@ def final_table(metrics_path: Path) -> tuple[str, list[dict]]:
 
 
 def main(argv: list[str]) -> int:
+    from mcep.algos.td3bc import TD3BCMCEPConfig
     from mcep.collect import make_dataset
-    from mcep.train import TrainConfig, train
+    from mcep.config import RunOptions, TrainConfig
+    from mcep.train import train
 
     cfg = tyro.cli(DemoConfig, args=argv, prog="mcep demo")
     t0 = time.perf_counter()
@@ -83,17 +85,17 @@ def main(argv: list[str]) -> int:
     run_dir = out / "run"
     if run_dir.exists():
         shutil.rmtree(run_dir)
-    train_cfg = TrainConfig(
-        algo="td3bc-mcep",
+    run = RunOptions(
         dataset=str(data_path),
         env="Hopper-v5",
         steps=cfg.steps,
-        seed=cfg.seed,
+        seeds=(cfg.seed,),
         eval_every=cfg.eval_every,
         eval_episodes=cfg.eval_episodes,
         out=str(run_dir),
         progress=cfg.progress,
     )
+    train_cfg = TrainConfig("td3bc-mcep", run, TD3BCMCEPConfig())
     print(f"training td3bc-mcep for {cfg.steps} updates -> {run_dir}")
     train(train_cfg)
     table, final = final_table(run_dir / "metrics.jsonl")

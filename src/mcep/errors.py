@@ -7,3 +7,7 @@ class UserError(Exception):
     The message must name the thing (file, key, value) and what was expected. The CLI prints
     ``mcep: error: <message>`` on one line and exits with status 2, with no traceback.
     """
+
+
+class McepWarning(UserWarning):
+    """A setting that is allowed but probably not meant; the CLI prints ``mcep: warning: ...``."""

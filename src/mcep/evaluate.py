@@ -8,7 +8,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
-import numpy as np
 import tyro
 
 from mcep.errors import UserError
@@ -56,41 +55,6 @@ class EvaluateConfig:
         )
 
 
-def load_latest(run_dir: Path):
-    """(config, run facts, agent, states, obs_mean, obs_std, step) of the latest checkpoint."""
-    import jax
-
-    from mcep import checkpoint as ckpt
-    from mcep.algos.base import Spec
-    from mcep.registry import build_agent
-    from mcep.train import load_run_config
-
-    cfg = load_run_config(run_dir)
-    facts_path = run_dir / "run.json"
-    if not facts_path.is_file():
-        raise UserError(f"{run_dir}: no run.json; was it written by mcep train?")
-    facts = json.loads(facts_path.read_text())
-    found = ckpt.list_checkpoints(run_dir / "checkpoints")
-    if not found:
-        raise UserError(
-            f"{run_dir}/checkpoints: no checkpoint yet (one is written at every evaluation)"
-        )
-    step, path = found[-1]
-    agent = build_agent(cfg.algo, cfg)
-    spec = Spec(facts["obs_dim"], facts["act_dim"])
-    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in cfg.seed_list])
-    template = {
-        "agent": jax.eval_shape(lambda k: jax.vmap(agent.init, in_axes=(0, None))(k, spec), keys),
-        "obs_mean": np.zeros(spec.obs_dim, np.float32),
-        "obs_std": np.zeros(spec.obs_dim, np.float32),
-    }
-    try:
-        tree, _ = ckpt.load(path, template)
-    except (ValueError, OSError) as err:
-        raise UserError(f"{path}: cannot restore checkpoint ({err})") from None
-    return cfg, facts, agent, tree["agent"], tree["obs_mean"], tree["obs_std"], step
-
-
 def select_slots(slots, policy: str | None) -> list[int]:
     if policy is None:
         return list(range(len(slots)))
@@ -110,7 +74,9 @@ def main(argv: list[str]) -> int:
     import jax
 
     from mcep.envs.scores import RefScores, normalized_score
+    from mcep.policy_eval import evaluate_states, make_policy_fn
     from mcep.report import format_table, mean_stderr
+    from mcep.rundir import load_latest
     from mcep.selection import (
         check_selection,
         describe,
@@ -118,7 +84,6 @@ def main(argv: list[str]) -> int:
         selection_params,
         selection_record,
     )
-    from mcep.train import evaluate_states, make_policy_fn
 
     args = tyro.cli(EvaluateConfig, args=argv, prog="mcep evaluate")
     if args.episodes <= 0:
@@ -160,7 +125,7 @@ def main(argv: list[str]) -> int:
     )
     selected = selection_record(agent, selection)
     records = []
-    for i, seed in enumerate(cfg.seed_list):
+    for i, seed in enumerate(cfg.run.seeds):
         for j in chosen:
             slot, r = agent.slots[j], returns[i, j]
             score = normalized_score(float(r.mean()), ref)
@@ -200,7 +165,7 @@ def main(argv: list[str]) -> int:
     )
     print(f"action selection: {describe(agent, selection)}")
     print(format_table(["seed", "policy", name, "return (mean +- std)", "normalized"], rows))
-    if len(cfg.seed_list) > 1:
+    if len(cfg.run.seeds) > 1:
         summary = []
         for j in chosen:
             slot = agent.slots[j]
@@ -212,7 +177,7 @@ def main(argv: list[str]) -> int:
             m, se = mean_stderr(vals)
             summary.append([slot.role, f"{slot.strength:g}", f"{m:.1f} +- {se:.1f}"])
         what = "normalized score" if ref else "return"
-        print(f"\nover {len(cfg.seed_list)} seeds ({what}, mean +- standard error):")
+        print(f"\nover {len(cfg.run.seeds)} seeds ({what}, mean +- standard error):")
         print(format_table(["policy", name, what], summary))
     print(f"normalized with {ref.source}" if ref else "no reference scores: returns only")
     return 0

@@ -13,6 +13,7 @@ as in a run of the base alone (tested).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -22,8 +23,13 @@ import jax.numpy as jnp
 import optax
 
 from mcep.algos.base import Algorithm, Batch, Params, Spec, gradient_step
+from mcep.errors import McepWarning
 
 EVAL_STREAM = 0x3CE9  # fold-in constant separating the evaluation policies' key stream
+
+
+class StricterEvaluationWarning(McepWarning):
+    """An evaluation strength constrains more than the target policy's."""
 
 
 class AgentState(NamedTuple):
@@ -113,8 +119,24 @@ def with_mcep(
     eval_strengths: Sequence[float] = (),
     eval_actor_lr: float | None = None,
     name: str | None = None,
+    warn_stricter: bool = True,
 ) -> Agent:
-    """Wrap ``base`` with evaluation policies at ``eval_strengths`` (none: the plain base)."""
+    """Wrap ``base`` with evaluation policies at ``eval_strengths`` (none: the plain base).
+
+    An evaluation strength that is *stricter* than the target's gets a warning, not an error:
+    ablations (the paper's Figure 7) train such policies on purpose (``warn_stricter=False``
+    when a trained run is only being loaded).
+    """
+    sign = {"larger": 1.0, "smaller": -1.0}[base.milder]
+    stricter = [s for s in eval_strengths if sign * (float(s) - base.target_strength) < 0]
+    if stricter and warn_stricter:
+        warnings.warn(
+            f"{base.name}: evaluation {base.strength_name} {', '.join(f'{s:g}' for s in stricter)}"
+            f" constrains more than the target's {base.target_strength:g} ({base.milder} "
+            f"{base.strength_name} is milder); the evaluation policy is then no milder",
+            StricterEvaluationWarning,
+            stacklevel=2,
+        )
     opt = (
         base.actor_optimizer if eval_actor_lr is None else base.make_actor_optimizer(eval_actor_lr)
     )

@@ -1,120 +1,102 @@
-"""Algorithm names -> agents. ``X-mcep`` is always the MCEP plug-in around base ``X``."""
+"""Algorithm names -> their config class and builder. ``X-mcep`` is the MCEP plug-in around X.
+
+Every hyper-parameter, strengths included, is a field of the name's config class, with its
+default there; nothing is decided here.
+"""
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from mcep.algos.base import Algorithm
 from mcep.mcep import Agent, with_mcep
 
 
-def _td3bc(cfg: Any) -> Algorithm:
-    from mcep.algos.td3bc import make_td3bc
+@dataclass(frozen=True)
+class Entry:
+    """One ``mcep train`` algorithm."""
 
-    alpha = 2.5 if cfg.alpha_target is None else cfg.alpha_target
-    return make_td3bc(cfg.td3bc, alpha_target=alpha)
-
-
-def _awac(cfg: Any) -> Algorithm:
-    from mcep.algos.awac import make_awac
-
-    lmbda = 1.0 if cfg.lambda_target is None else cfg.lambda_target
-    return make_awac(cfg.awac, lambda_target=lmbda)
+    config: type  # its config dataclass (frozen)
+    build: Callable[[Any], Algorithm]  # config -> the base algorithm
+    target_field: str | None  # the config field of the target policy's strength
+    eval_field: str | None  # X-mcep: the config field of the evaluation strengths
+    summary: str  # one line for `mcep train --help`
 
 
-def _dql(cfg: Any) -> Algorithm:
-    from dataclasses import replace
+@functools.cache
+def entries() -> dict[str, Entry]:
+    from mcep.algos import awac, bc, cql, crr, dql, eql, iql, td3bc
 
-    from mcep.algos.dql import grad_norm_for, make_dql
+    def pair(name, cfg, mcep_cfg, build, strength, what):
+        return {
+            name: Entry(cfg, build, f"{strength}_target", None, what),
+            f"{name}-mcep": Entry(
+                mcep_cfg,
+                build,
+                f"{strength}_target",
+                f"{strength}_eval",
+                f"{what} + MCEP evaluation policies",
+            ),
+        }
 
-    dql = cfg.dql
-    if dql.grad_norm is None:  # the public code's per-task value
-        dql = replace(dql, grad_norm=grad_norm_for(getattr(cfg, "dataset", "") or ""))
-    eta = 1.0 if cfg.eta_target is None else cfg.eta_target
-    return make_dql(dql, eta_target=eta)
-
-
-def _cql(cfg: Any) -> Algorithm:
-    from mcep.algos.cql import make_cql
-
-    weight = 5.0 if cfg.cql_min_q_weight is None else cfg.cql_min_q_weight
-    return make_cql(cfg.cql, min_q_weight=weight)
-
-
-def _crr(cfg: Any) -> Algorithm:
-    from mcep.algos.crr import make_crr
-
-    beta = 1.0 if cfg.crr_beta_target is None else cfg.crr_beta_target
-    return make_crr(cfg.crr, beta_target=beta)
-
-
-def _bc(cfg: Any) -> Algorithm:
-    from mcep.algos.bc import make_bc
-
-    return make_bc(cfg.bc, name="bc")
-
-
-def _bc10(cfg: Any) -> Algorithm:
-    from mcep.algos.bc import make_bc
-
-    # The same learner; train.py keeps only the top --bc-top-fraction episodes for it.
-    return make_bc(cfg.bc, name="bc-10")
-
-
-def _iql(cfg: Any) -> Algorithm:
-    from mcep.algos.iql import make_iql
-
-    beta = 3.0 if cfg.beta_target is None else cfg.beta_target
-    return make_iql(cfg.iql, beta_target=beta, run_steps=getattr(cfg, "steps", None))
-
-
-def _eql(cfg: Any) -> Algorithm:
-    from mcep.algos.eql import make_eql
-
-    beta = 3.0 if cfg.beta_target is None else cfg.beta_target
-    return make_eql(cfg.eql, beta_target=beta, run_steps=getattr(cfg, "steps", None))
-
-
-# base name -> (builder from the train config, name of that config's eval-strength field;
-# None for bases without an MCEP variant)
-BASES: dict[str, tuple[Callable[[Any], Algorithm], str | None]] = {
-    "td3bc": (_td3bc, "alpha_eval"),
-    "awac": (_awac, "lambda_eval"),
-    "dql": (_dql, "eta_eval"),
-    "cql": (_cql, None),
-    "crr": (_crr, "crr_beta_eval"),
-    "bc": (_bc, None),
-    "bc-10": (_bc10, None),
-    "iql": (_iql, "beta_eval"),
-    "eql": (_eql, "beta_eval"),
-}
+    return {
+        **pair("td3bc", td3bc.TD3BCConfig, td3bc.TD3BCMCEPConfig, td3bc.make_td3bc, "alpha",
+               "TD3+BC"),
+        **pair("awac", awac.AWACConfig, awac.AWACMCEPConfig, awac.make_awac, "lambda",
+               "AWAC"),
+        **pair("dql", dql.DQLConfig, dql.DQLMCEPConfig, dql.make_dql, "eta",
+               "Diffusion-QL"),
+        **pair("iql", iql.IQLConfig, iql.IQLMCEPConfig, iql.make_iql, "beta",
+               "Implicit Q-Learning"),
+        **pair("eql", eql.EQLConfig, eql.EQLMCEPConfig, eql.make_eql, "beta",
+               "Extreme Q-Learning"),
+        **pair("crr", crr.CRRConfig, crr.CRRMCEPConfig, crr.make_crr, "beta",
+               "Critic Regularized Regression"),
+        "cql": Entry(cql.CQLConfig, cql.make_cql, "min_q_weight", None,
+                     "Conservative Q-Learning (no MCEP variant)"),
+        "bc": Entry(bc.BCConfig, functools.partial(bc.make_bc, name="bc"), None, None,
+                    "behaviour cloning"),
+        "bc-10": Entry(bc.BC10Config, functools.partial(bc.make_bc, name="bc-10"), None, None,
+                       "behaviour cloning on the top 10% of episodes by return"),
+    }  # fmt: skip
 
 
 def algorithm_names() -> list[str]:
-    return [
-        n
-        for base, (_, field) in BASES.items()
-        for n in ((base, f"{base}-mcep") if field is not None else (base,))
-    ]
+    return list(entries())
 
 
-def build_agent(name: str, cfg: Any) -> Agent:
-    """The agent for ``name`` ("td3bc", "td3bc-mcep", ...) with hyper-parameters from ``cfg``."""
+def entry(name: str) -> Entry:
     from mcep.errors import UserError
 
-    base_name, mcep = (name[: -len("-mcep")], True) if name.endswith("-mcep") else (name, False)
-    if base_name not in BASES:
-        raise UserError(f"unknown algorithm {name!r}; expected one of {algorithm_names()}")
-    builder, strength_field = BASES[base_name]
-    base = builder(cfg)
-    strengths: tuple[float, ...] = ()
-    if mcep and (not base.supports_mcep or strength_field is None):
+    found = entries().get(name)
+    base = name.removesuffix("-mcep")
+    if found is None and name != base and base in entries():
         raise UserError(
-            f"algorithm {name!r}: {base_name} has no MCEP variant; use --algo {base_name} "
-            f"(MCEP variants: {', '.join(n for n in algorithm_names() if n.endswith('-mcep'))})"
+            f"algorithm {name!r}: {base} has no MCEP variant (no policy constraint to relax, or "
+            f"no critic); use {base}. MCEP variants: "
+            + ", ".join(n for n in entries() if n.endswith("-mcep"))
         )
-    if mcep:
-        given = getattr(cfg, strength_field, None)
-        strengths = tuple(given) if given else (base.default_eval_strength,)
-    return with_mcep(base, strengths, eval_actor_lr=getattr(cfg, "eval_actor_lr", None), name=name)
+    if found is None:
+        raise UserError(f"unknown algorithm {name!r}; expected one of {', '.join(entries())}")
+    return found
+
+
+def default_config(name: str) -> Any:
+    """The config of ``name`` with every default."""
+    return entry(name).config()
+
+
+def build_agent(name: str, params: Any, warn_stricter: bool = True) -> Agent:
+    """The agent for ``name`` ("td3bc", "td3bc-mcep", ...) from its config ``params``."""
+    e = entry(name)
+    if not isinstance(params, e.config):
+        raise TypeError(f"{name} takes a {e.config.__name__}, got {type(params).__name__}")
+    base = e.build(params)
+    strengths = tuple(getattr(params, e.eval_field)) if e.eval_field else ()
+    lr = getattr(params, "eval_actor_lr", None)
+    if lr == getattr(params, "actor_lr", None):
+        lr = None  # the base's own actor optimiser (IQL's decay, DQL's clip included)
+    return with_mcep(base, strengths, eval_actor_lr=lr, name=name, warn_stricter=warn_stricter)

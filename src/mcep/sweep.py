@@ -5,7 +5,7 @@ of the listed values is one *job*, one run directory under ``out``::
 
     out = "runs/sweeps/td3bc-alpha"   # job directories go here
 
-    [train]                           # every job: any `mcep train` field (nested: [train.td3bc])
+    [train]                           # every job: the algorithm and any of its settings
     algo = "td3bc-mcep"
     steps = 1_000_000
     seeds = [0, 1, 2, 3, 4]           # seeds stay one vectorised job
@@ -15,7 +15,9 @@ of the listed values is one *job*, one run directory under ``out``::
     dataset = ["data/hopper-medium-v5.hdf5", "data/walker2d-medium-v5.hdf5"]
     alpha_target = [2.5, 10]
 
-Several ``[[grid]]`` tables instead of one ``[grid]`` add up their jobs (e.g. plain TD3BC at
+The settings are the flat fields of a run's ``config.json`` (``mcep.config``): the run options
+and the fields of the algorithm's own config; one that the job's algorithm does not have is an
+error. Several ``[[grid]]`` tables instead of one ``[grid]`` add up their jobs (e.g. plain TD3BC at
 many alphas, then TD3BC-MCEP at one). A job's directory is named by its grid values
 (``dataset=hopper-medium-v5__alpha_target=2.5``).
 
@@ -30,7 +32,6 @@ file keeps two processes off the same job. ``--commands`` prints each job as an
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import json
 import os
@@ -39,7 +40,7 @@ import shlex
 import socket
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, get_type_hints
+from typing import Annotated, Any
 
 import tyro
 
@@ -81,37 +82,6 @@ class Job:
 # the sweep file
 
 
-def _check_fields(cls: type, table: dict, where: str) -> None:
-    """Refuse keys that ``cls`` (a config dataclass) does not have, naming the closest."""
-    import difflib
-
-    hints = get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    for key, value in table.items():
-        if key not in names:
-            close = difflib.get_close_matches(key, names, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise UserError(f"{where}: {key!r} is not an mcep train setting{hint}")
-        if dataclasses.is_dataclass(hints[key]):
-            if not isinstance(value, dict):
-                raise UserError(f"{where}: {key!r} must be a table ([{where}.{key}])")
-            _check_fields(hints[key], value, f"{where}.{key}")
-
-
-def _merge(base: dict, extra: dict) -> dict:
-    out = dict(base)
-    for k, v in extra.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
-def _set_dotted(d: dict, key: str, value: Any) -> dict:
-    head, _, rest = key.partition(".")
-    if not rest:
-        return {**d, head: value}
-    return {**d, head: _set_dotted(d.get(head, {}), rest, value)}
-
-
 def _label(value: Any) -> str:
     if isinstance(value, str):
         text = Path(value.rstrip("/")).name
@@ -128,7 +98,7 @@ def load_sweep(path: str | Path) -> tuple[Path, list[Job]]:
     """(out directory, jobs) of a sweep file, every job's config checked."""
     import tomllib
 
-    from mcep.train import TrainConfig, config_from_json, config_to_json
+    from mcep.config import from_json
 
     path = Path(path)
     try:
@@ -150,18 +120,15 @@ def load_sweep(path: str | Path) -> tuple[Path, list[Job]]:
     grids = grids if isinstance(grids, list) else [grids]  # [grid] or several [[grid]]
     if not isinstance(fixed, dict) or not all(isinstance(g, dict) for g in grids):
         raise UserError(f"{path}: [train] must be a table and [grid] a table or [[grid]] tables")
-    _check_fields(TrainConfig, fixed, f"{path} [train]")
     if "out" in fixed or any("out" in g for g in grids):
         raise UserError(f"{path}: a job's 'out' is set by the sweep (out/<job name>)")
     for grid in grids:
         for key, values in grid.items():
             if not isinstance(values, list) or not values:
                 raise UserError(f"{path} [grid]: {key!r} must be a non-empty list of values")
-            _check_fields(TrainConfig, _set_dotted({}, key, None), f"{path} [grid]")
             if len({json.dumps(v) for v in values}) != len(values):
                 raise UserError(f"{path} [grid]: {key!r} lists a value twice")
 
-    defaults = config_to_json(TrainConfig())
     jobs, names = [], set()
     for grid in grids:
         keys = list(grid)
@@ -171,20 +138,14 @@ def load_sweep(path: str | Path) -> tuple[Path, list[Job]]:
         for combo in itertools.product(*(grid[k] for k in keys)):
             index = len(jobs)
             values = dict(zip(keys, combo, strict=True))
-            settings = _merge(defaults, fixed)
-            for k, v in values.items():
-                settings = _set_dotted(settings, k, v)
-            name = "__".join(f"{k.split('.')[-1]}={_label(values[k])}" for k in named) or "job"
+            name = "__".join(f"{k}={_label(values[k])}" for k in named) or "job"
             if name in names:
                 raise UserError(f"{path}: two jobs would share the directory name {name!r}")
             names.add(name)
-            settings["out"] = str(out / name)
-            try:
-                cfg = config_from_json(settings)
-            except (TypeError, ValueError) as err:
-                raise UserError(f"{path}: job {index} ({name}): {err}") from None
-            if not cfg.dataset:
+            settings = {**fixed, **values, "out": str(out / name)}
+            if not settings.get("dataset"):
                 raise UserError(f"{path}: no dataset; set [train] dataset or a [grid] dataset list")
+            cfg = from_json(settings, where=f"{path}: job {index} ({name})")
             jobs.append(Job(index, name, values, cfg))
     return out, jobs
 
@@ -209,12 +170,12 @@ def job_status(job: Job) -> tuple[str, int]:
     """("pending" | "running" | "partial" | "done", latest checkpoint step)."""
     from mcep import checkpoint as ckpt
 
-    out = Path(job.config.out)
+    out = Path(job.config.run.out)
     found = ckpt.list_checkpoints(out / "checkpoints")
     step = found[-1][0] if found else 0
     if (out / ".lock").exists() and _lock_alive(out / ".lock"):
         return "running", step
-    if step >= job.config.steps:
+    if step >= job.config.run.steps:
         return "done", step
     if step > 0 or (out / "config.json").exists():
         return "partial", step
@@ -262,50 +223,25 @@ def _take_lock(lock: Path) -> bool:
 
 def _check_same_config(job: Job) -> None:
     """A job directory from an earlier sweep file must have the same settings (but steps)."""
-    from mcep.train import config_to_json, load_run_config
+    from mcep.config import same_settings, to_json
+    from mcep.rundir import load_run_config
 
-    path = Path(job.config.out)
+    path = Path(job.config.run.out)
     if not (path / "config.json").is_file():
         return
-    old = config_to_json(load_run_config(path))
-    new = config_to_json(job.config)
-    for key in sorted(set(old) | set(new)):
-        if key in ("steps", "progress"):
-            continue
-        if old.get(key) != new.get(key):
-            raise UserError(
-                f"{path}/config.json: {key} is {old.get(key)!r} but the sweep file now says "
-                f"{new.get(key)!r}; move that directory away or change the sweep's out"
-            )
+    old, new = to_json(load_run_config(path)), to_json(job.config)
+    for key in same_settings(old, new):
+        raise UserError(
+            f"{path}/config.json: {key} is {old.get(key)!r} but the sweep file now says "
+            f"{new.get(key)!r}; move that directory away or change the sweep's out"
+        )
 
 
 def train_command(job: Job) -> str:
     """The `mcep train` command line that runs ``job`` on its own."""
-    from mcep.train import TrainConfig, config_to_json
+    from mcep.config import flags_of
 
-    defaults = config_to_json(TrainConfig())
-    settings = config_to_json(job.config)
-
-    def flags(d: dict, ref: dict, prefix: str) -> list[str]:
-        args: list[str] = []
-        for key, value in d.items():
-            if key == "progress":
-                continue
-            name = f"--{prefix}{key.replace('_', '-')}"
-            if isinstance(value, dict):
-                args += flags(value, ref.get(key, {}), f"{prefix}{key}.")
-            elif value != ref.get(key) or key in ("algo", "dataset", "out"):
-                if isinstance(value, bool):
-                    args.append(name if value else f"--{prefix}no-{key.replace('_', '-')}")
-                elif isinstance(value, (list, tuple)):
-                    args += [name, *(format(v) for v in value)]
-                elif value is None:
-                    args += [name, "None"]
-                else:
-                    args += [name, str(value)]
-        return args
-
-    return " ".join(["mcep", "train", *(shlex.quote(a) for a in flags(settings, defaults, ""))])
+    return " ".join(["mcep", "train", *(shlex.quote(a) for a in flags_of(job.config))])
 
 
 def run_job(job: Job, progress: bool) -> str:
@@ -316,17 +252,17 @@ def run_job(job: Job, progress: bool) -> str:
     if status == "done":
         return f"done already (step {step})"
     if status == "running":
-        return _locked_message(Path(job.config.out) / ".lock")
+        return _locked_message(Path(job.config.run.out) / ".lock")
     _check_same_config(job)
-    out = Path(job.config.out)
+    out = Path(job.config.run.out)
     lock = out / ".lock"
     if not _take_lock(lock):
-        return _locked_message(Path(job.config.out) / ".lock")
+        return _locked_message(lock)
     try:
         resume = (out / "config.json").exists()
-        cfg = dataclasses.replace(job.config, progress=progress)
-        train(cfg, resume=resume, progress=progress)  # writes config.json with the new steps
-        return f"trained to step {job.config.steps}" + (f" (from step {step})" if step else "")
+        train(job.config, resume=resume, progress=progress)  # config.json gets the new steps
+        steps = job.config.run.steps
+        return f"trained to step {steps}" + (f" (from step {step})" if step else "")
     finally:
         lock.unlink(missing_ok=True)
 
@@ -357,12 +293,12 @@ def report_rows(jobs: list[Job]) -> tuple[list[str], list[list[str]], str]:
     rows, metrics, refs = [], set(), set()
     for job in jobs:
         shown = [_label(job.values[k]) if k in job.values else "-" for k in keys]
-        path = Path(job.config.out) / "metrics.jsonl"
+        path = Path(job.config.run.out) / "metrics.jsonl"
         summary = score_summary(read_metrics(path)) if path.is_file() else []
         if not summary:
             rows.append([str(job.index), *shown, "-", "-", "-", "-", "-", ""])
             continue
-        chosen = _offline_choice(Path(job.config.out), summary[0]["step"])
+        chosen = _offline_choice(Path(job.config.run.out), summary[0]["step"])
         for s in summary:
             metrics.add(s["metric"])
             refs.add(s["reference_scores"] or "none (raw returns)")
@@ -399,7 +335,9 @@ def main(argv: list[str]) -> int:
         rows = []
         for j in jobs:
             status, step = job_status(j)
-            shown = f"{status} (step {step}/{j.config.steps})" if status != "pending" else status
+            shown = (
+                f"{status} (step {step}/{j.config.run.steps})" if status != "pending" else status
+            )
             rows.append([j.index, (j.index % shard[1]) + 1, j.name, shown])
         print(f"{args.spec}: {len(jobs)} jobs under {out} (shards of {shard[1]})")
         print(format_table(["job", "shard", "name", "status"], rows))

@@ -19,7 +19,9 @@ from pathlib import Path
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE.parent))
 
-# name -> (flags of the command that recorded the rows, at the time they were recorded)
+# name -> flags of the command that recorded the rows, in the form of that time (mcep 0.1:
+# `mcep train --algo NAME --FAMILY.hidden ...`; tests/test_golden.py has the same runs in
+# today's form)
 RUNS: dict[str, list[str]] = {
     "td3bc-mcep": ["--td3bc.hidden", "16", "16", "--alpha-eval", "5", "10"],
     "awac-mcep": ["--awac.hidden", "16", "16", "--lambda-eval", "0.3", "0.6"],

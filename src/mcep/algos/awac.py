@@ -45,8 +45,10 @@ from mcep.nets import (
 
 @dataclass(frozen=True)
 class AWACConfig:
-    """AWAC(-MCEP) hyper-parameters (defaults: the MCEP authors' code)."""
+    """AWAC: hyper-parameters (defaults: the MCEP authors' code)."""
 
+    lambda_target: float = 1.0
+    """lambda of the target policy's advantage weights exp(A / lambda) (smaller = milder)."""
     actor_lr: float = 3e-5
     """Adam learning rate of the target policy (and, unless overridden, evaluation policies)."""
     critic_lr: float = 3e-4
@@ -63,6 +65,20 @@ class AWACConfig:
     """Upper clip of the mean critic value in the evaluation policy's loss."""
     normalize_states: bool = False
     """Standardise observations with the dataset's mean and std (the authors' AWAC does not)."""
+    reward_scale: bool = True
+    """Hopper/HalfCheetah/Walker2d: rewards x 1000 / (max - min episode return), as the
+    authors' code does."""
+
+
+@dataclass(frozen=True)
+class AWACMCEPConfig(AWACConfig):
+    """AWAC-MCEP: AWAC's target policy and critic, plus evaluation policies with their own
+    objective -Q + lambda^e log pi(a_data|s) (paper eq. 8)."""
+
+    lambda_eval: tuple[float, ...] = (0.6,)
+    """lambda^e of each evaluation policy, all trained at once against the one critic."""
+    eval_actor_lr: float | None = None
+    """Adam learning rate of the evaluation policies (default: actor_lr; recorded resolved)."""
 
 
 class AWACState(NamedTuple):
@@ -78,7 +94,8 @@ def advantage_weights(adv: jax.Array, lmbda: float | jax.Array, max_weight: floa
     return jax.lax.stop_gradient(jnp.minimum(jnp.exp(adv / lmbda), max_weight))
 
 
-def make_awac(cfg: AWACConfig, lambda_target: float = 1.0) -> Algorithm:
+def make_awac(cfg: AWACConfig) -> Algorithm:
+    lambda_target = cfg.lambda_target
     actor_opt = optax.adam(cfg.actor_lr)
     critic_opt = optax.adam(cfg.critic_lr)
     critic_net = CriticEnsemble(cfg.hidden, num=2)
@@ -161,12 +178,12 @@ def make_awac(cfg: AWACConfig, lambda_target: float = 1.0) -> Algorithm:
         name="awac",
         strength_name="lambda",
         target_strength=lambda_target,
-        default_eval_strength=0.6,
+        milder="smaller",
         init=init,
         update=update,
         init_actor=init_actor,
         actor_optimizer=actor_opt,
-        scales_rewards=True,
+        scales_rewards=cfg.reward_scale,
         policy_loss=policy_loss,
         policy_update_due=every_step,
         target_actor=lambda state: state.actor,

@@ -26,6 +26,14 @@ class Spec(NamedTuple):
     max_action: float = 1.0
 
 
+class RunFacts(NamedTuple):
+    """What a config's automatic values follow from (``resolved(facts)`` of a config class)."""
+
+    dataset: str  # the dataset path or id, as given
+    steps: int  # the run's number of updates
+    act_dim: int
+
+
 class Batch(NamedTuple):
     observations: jax.Array  # (B, obs_dim)
     actions: jax.Array  # (B, act_dim)
@@ -47,9 +55,11 @@ class Algorithm:
     """
 
     name: str
-    strength_name: str  # "alpha", "lambda" or "eta": what the constraint knob is called
+    strength_name: str  # "alpha", "lambda", "eta" or "beta": what the constraint knob is called
     target_strength: float
-    default_eval_strength: float
+    # Which way of the strength relaxes the constraint: "larger" (TD3BC's alpha, DQL's eta,
+    # IQL's beta) or "smaller" (AWAC's lambda, CRR's beta).
+    milder: str
     init: Callable[[jax.Array, Spec], State]
     # update(state, batch, key, step): one critic step and, when due, one target-policy step.
     # ``step`` is the global update index, the same for every vmapped seed, so a delayed

@@ -41,6 +41,14 @@ class BCConfig:
     """Standardise observations with the (filtered) dataset's mean and std (+1e-3)."""
 
 
+@dataclass(frozen=True)
+class BC10Config(BCConfig):
+    """10%-BC: BC on the dataset's best episodes only."""
+
+    top_fraction: float = 0.1
+    """Train on this fraction of the dataset's episodes, those with the highest returns."""
+
+
 class BCState(NamedTuple):
     actor: Params
     actor_opt: optax.OptState
@@ -81,7 +89,7 @@ def make_bc(cfg: BCConfig, name: str = "bc") -> Algorithm:
         name=name,
         strength_name="none",
         target_strength=0.0,
-        default_eval_strength=0.0,
+        milder="larger",  # unused: BC has no constraint knob
         init=init,
         update=update,
         init_actor=init_actor,

@@ -33,6 +33,7 @@ min_q_weight; ``policy_loss`` ignores it (it acts on the critic only).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -44,6 +45,7 @@ from mcep.algos.base import (
     Algorithm,
     Batch,
     Params,
+    RunFacts,
     Spec,
     every_step,
     gradient_step,
@@ -60,8 +62,12 @@ from mcep.nets import (
 
 @dataclass(frozen=True)
 class CQLConfig:
-    """CQL hyper-parameters (defaults: the official code's Gym-MuJoCo settings)."""
+    """CQL: hyper-parameters (defaults: the official code's Gym-MuJoCo settings). CQL has no
+    MCEP variant: its actor has no policy constraint to relax."""
 
+    min_q_weight: float = 5.0
+    """alpha, the weight of the conservative (min-Q) term in the critic loss (the official
+    Gym-MuJoCo value)."""
     actor_lr: float = 1e-4
     """Adam learning rate of the policy and of its entropy temperature."""
     critic_lr: float = 3e-4
@@ -88,7 +94,7 @@ class CQLConfig:
     """Subtract alpha * log pi(a'|s') in the TD target (soft backup). The official code's
     default is False (``deterministic_backup``)."""
     target_entropy: float | None = None
-    """Entropy target of the temperature tuning; None means -act_dim."""
+    """Entropy target of the temperature tuning (default: -act_dim; recorded resolved)."""
     bc_steps: int = 0
     """For the first this many updates the actor maximises log pi(a_data|s) (plus entropy)
     instead of Q, as the official code's ``policy_eval_start`` does; 0 (CORL/JaxCQL) means
@@ -96,6 +102,11 @@ class CQLConfig:
     normalize_states: bool = False
     """Standardise observations with the dataset's mean and std (the official code does
     not)."""
+
+    def resolved(self, facts: RunFacts) -> CQLConfig:
+        if self.target_entropy is not None:
+            return self
+        return dataclasses.replace(self, target_entropy=-float(facts.act_dim))
 
 
 class CQLState(NamedTuple):
@@ -124,7 +135,8 @@ def conservative_gap(
     return (lse - q_data).mean(axis=-1)
 
 
-def make_cql(cfg: CQLConfig, min_q_weight: float = 5.0) -> Algorithm:
+def make_cql(cfg: CQLConfig) -> Algorithm:
+    min_q_weight = cfg.min_q_weight
     actor_opt = optax.adam(cfg.actor_lr)
     critic_opt = optax.adam(cfg.critic_lr)
     alpha_opt = optax.adam(cfg.actor_lr)
@@ -281,7 +293,7 @@ def make_cql(cfg: CQLConfig, min_q_weight: float = 5.0) -> Algorithm:
         name="cql",
         strength_name="min_q_weight",
         target_strength=min_q_weight,
-        default_eval_strength=min_q_weight,  # unused: CQL has no MCEP variant
+        milder="smaller",  # unused: CQL has no MCEP variant
         init=init,
         update=update,
         init_actor=init_actor,

@@ -57,8 +57,10 @@ from mcep.nets import (
 
 @dataclass(frozen=True)
 class CRRConfig:
-    """CRR(-MCEP) hyper-parameters (defaults: Acme's CRR, with the MCEP paper's twin critics)."""
+    """CRR: hyper-parameters (defaults: Acme's CRR, with the MCEP paper's twin critics)."""
 
+    beta_target: float = 1.0
+    """beta of the target policy's weights exp(A / beta) (smaller = milder)."""
     actor_lr: float = 3e-4
     """Adam learning rate of the target policy (and, unless overridden, evaluation policies)."""
     critic_lr: float = 3e-4
@@ -78,6 +80,17 @@ class CRRConfig:
     not)."""
 
 
+@dataclass(frozen=True)
+class CRRMCEPConfig(CRRConfig):
+    """CRR-MCEP: CRR's target policy and critic, plus evaluation policies with the same
+    weighted-regression loss at milder betas."""
+
+    beta_eval: tuple[float, ...] = (0.6,)
+    """beta of each evaluation policy, all trained at once against the one critic."""
+    eval_actor_lr: float | None = None
+    """Adam learning rate of the evaluation policies (default: actor_lr; recorded resolved)."""
+
+
 class CRRState(NamedTuple):
     critic: Params
     critic_target: Params
@@ -91,7 +104,8 @@ def crr_weights(adv: jax.Array, beta: float | jax.Array, max_weight: float) -> j
     return advantage_weights(adv, beta, max_weight)
 
 
-def make_crr(cfg: CRRConfig, beta_target: float = 1.0) -> Algorithm:
+def make_crr(cfg: CRRConfig) -> Algorithm:
+    beta_target = cfg.beta_target
     actor_opt = optax.adam(cfg.actor_lr)
     critic_opt = optax.adam(cfg.critic_lr)
     critic_net = CriticEnsemble(cfg.hidden, num=2)
@@ -169,7 +183,7 @@ def make_crr(cfg: CRRConfig, beta_target: float = 1.0) -> Algorithm:
         name="crr",
         strength_name="beta",
         target_strength=beta_target,
-        default_eval_strength=0.6,
+        milder="smaller",
         init=init,
         update=update,
         init_actor=init_actor,

@@ -16,6 +16,7 @@ the two strengths are needed for that; the plug-in (``mcep.mcep``) does the rest
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,6 +31,7 @@ from mcep.algos.base import (
     Algorithm,
     Batch,
     Params,
+    RunFacts,
     Spec,
     every_step,
     gradient_step,
@@ -43,8 +45,11 @@ MAX_ACTION = 1.0  # the loop's action range (D4RL locomotion)
 
 @dataclass(frozen=True)
 class DQLConfig:
-    """Diffusion-QL hyper-parameters (defaults: the public code, MuJoCo locomotion)."""
+    """DQL: Diffusion-QL hyper-parameters (defaults: the public code, MuJoCo locomotion)."""
 
+    eta_target: float = 1.0
+    """eta, the weight of the target policy's Q term against its diffusion BC loss (larger =
+    milder)."""
     actor_lr: float = 3e-4
     """Adam learning rate of the diffusion actor (and, unless overridden, evaluation policies)."""
     critic_lr: float = 3e-4
@@ -75,8 +80,9 @@ class DQLConfig:
     backup_samples: int = 10
     """Actions per next state for the max-Q backup."""
     grad_norm: float | None = None
-    """Clip of the global gradient norm of the critic and actor updates (<= 0: none). None: the
-    public code's value for the dataset's task (see GRAD_NORM), else 1.0."""
+    """Clip of the global gradient norm of the critic and actor updates (<= 0: none). Default:
+    the public code's value for the task the dataset's name spells, else 1.0 (recorded
+    resolved)."""
     eval_selection: Literal["softmax", "argmax", "sample"] = "softmax"
     """Deployment: pick among ``eval_candidates`` sampled actions by softmax (or argmax) over
     min target-Q, or just take one sample ("sample")."""
@@ -86,9 +92,25 @@ class DQLConfig:
     """Temperature of the softmax over Q."""
     normalize_states: bool = False
     """Standardise observations with the dataset's mean and std (the public code does not)."""
+
+    def resolved(self, facts: RunFacts) -> DQLConfig:
+        if self.grad_norm is not None:
+            return self
+        return dataclasses.replace(self, grad_norm=grad_norm_for(facts.dataset))
+
+
+@dataclass(frozen=True)
+class DQLMCEPConfig(DQLConfig):
+    """DQL-MCEP: DQL's target policy and critic, plus diffusion evaluation policies with the
+    same loss at milder etas (no public DQL-MCEP code exists)."""
+
+    eta_eval: tuple[float, ...] = (2.5,)
+    """eta of each evaluation policy, all trained at once against the one critic."""
+    eval_actor_lr: float | None = None
+    """Adam learning rate of the evaluation policies (default: actor_lr; recorded resolved)."""
     eval_init_from_target: bool = False
-    """DQL-MCEP: evaluation policies start from the target policy's initial weights (as the
-    MCEP authors' AWAC code does) instead of their own random init. No DQL-MCEP code exists."""
+    """Evaluation policies start from the target policy's initial weights (as the MCEP
+    authors' AWAC code does) instead of their own random init."""
 
 
 # The public code's per-task gradient-norm clip ("gn"); the fallback is its class default.
@@ -269,7 +291,8 @@ def _optimizer(lr: float, grad_norm: float) -> optax.GradientTransformation:
     return optax.flatten(opt)
 
 
-def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
+def make_dql(cfg: DQLConfig) -> Algorithm:
+    eta_target = cfg.eta_target
     grad_norm = DEFAULT_GRAD_NORM if cfg.grad_norm is None else cfg.grad_norm
     actor_opt = _optimizer(cfg.actor_lr, grad_norm)
     critic_opt = _optimizer(cfg.critic_lr, grad_norm)
@@ -372,7 +395,7 @@ def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
         name="dql",
         strength_name="eta",
         target_strength=eta_target,
-        default_eval_strength=2.5,
+        milder="larger",
         init=init,
         update=update,
         init_actor=init_actor,
@@ -383,7 +406,7 @@ def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
         target_actor=lambda state: state.actor,
         deploy_params=deploy_params,
         act=act,
-        eval_init_from_target=cfg.eval_init_from_target,
+        eval_init_from_target=getattr(cfg, "eval_init_from_target", False),  # DQL-MCEP only
         uses_state_normalization=cfg.normalize_states,
         # The target critics, as the public code's own selection in ``act`` uses them.
         critic_params=lambda state: state.critic_target,

@@ -33,13 +33,17 @@ import jax
 import jax.numpy as jnp
 
 from mcep.algos.base import Algorithm
-from mcep.algos.iql import make_awr_algorithm, resolve_decay_steps
+from mcep.algos.iql import AWRMCEPFields, DecayFromRun, make_awr_algorithm, resolve_decay_steps
 
 
 @dataclass(frozen=True)
-class EQLConfig:
-    """X-QL hyper-parameters (defaults: the official offline code, MuJoCo locomotion)."""
+class EQLConfig(DecayFromRun):
+    """EQL: Extreme Q-learning (X-QL) hyper-parameters (defaults: the official offline code,
+    MuJoCo locomotion)."""
 
+    beta_target: float = 3.0
+    """beta, the inverse temperature of the target policy's AWR weights exp(beta * (Q - V))
+    (the official locomotion config; larger = milder)."""
     actor_lr: float = 3e-4
     """Adam learning rate of the target policy (and, unless overridden, evaluation policies)."""
     critic_lr: float = 3e-4
@@ -67,7 +71,17 @@ class EQLConfig:
     """Cosine decay of the actor learning rate to 0 over ``decay_steps`` (the official
     opt_decay_schedule="cosine"); off: constant Adam lr."""
     decay_steps: int | None = None
-    """Length of the cosine decay (None: the run's --steps, as the official max_steps)."""
+    """Length of the cosine decay (default: the run's --steps, as the official max_steps;
+    recorded resolved)."""
+    reward_scale: bool = True
+    """Hopper/HalfCheetah/Walker2d: rewards x 1000 / (max - min episode return), as the
+    official code does."""
+
+
+@dataclass(frozen=True)
+class EQLMCEPConfig(AWRMCEPFields, EQLConfig):
+    """EQL-MCEP: EQL's critics, V and target policy, plus evaluation policies extracted by AWR
+    at larger betas (milder) against the very same Q and V."""
 
 
 def gumbel_rescale_loss(diff: jax.Array, beta: float, max_clip: float | None) -> jax.Array:
@@ -90,10 +104,8 @@ def huber_loss(x: jax.Array, delta: float) -> jax.Array:
     return 0.5 * quadratic**2 + delta * (abs_x - quadratic)
 
 
-def make_eql(cfg: EQLConfig, beta_target: float = 3.0, run_steps: int | None = None) -> Algorithm:
-    """X-QL; ``beta_target`` is the AWR inverse temperature of the target policy (official
-    MuJoCo config: 3), ``run_steps`` the run's length (for the actor lr's cosine decay). The
-    evaluation policies' default beta, 10, is our choice (no EQL-MCEP code exists)."""
+def make_eql(cfg: EQLConfig) -> Algorithm:
+    """X-QL as an :class:`Algorithm` (``cfg.decay_steps`` None: the official 1M updates)."""
     return make_awr_algorithm(
         name="eql",
         hidden=cfg.hidden,
@@ -103,11 +115,11 @@ def make_eql(cfg: EQLConfig, beta_target: float = 3.0, run_steps: int | None = N
         discount=cfg.discount,
         tau=cfg.tau,
         max_weight=cfg.max_weight,
-        decay_steps=resolve_decay_steps(cfg.actor_lr_decay, cfg.decay_steps, run_steps),
+        decay_steps=resolve_decay_steps(cfg.actor_lr_decay, cfg.decay_steps),
         value_objective=lambda diff: gumbel_rescale_loss(diff, cfg.loss_temperature, cfg.max_clip),
         td_objective=lambda x: huber_loss(x, cfg.huber_delta),
         value_layer_norm=cfg.value_layer_norm,
-        beta_target=beta_target,
-        default_eval_strength=10.0,
+        beta_target=cfg.beta_target,
+        scales_rewards=cfg.reward_scale,
         config=cfg,
     )

@@ -28,6 +28,7 @@ EQL (:mod:`mcep.algos.eql`) reuses this module's update with its own V and Q los
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -41,6 +42,7 @@ from mcep.algos.base import (
     Algorithm,
     Batch,
     Params,
+    RunFacts,
     Spec,
     every_step,
     gradient_step,
@@ -53,10 +55,23 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 DEFAULT_DECAY_STEPS = 1_000_000  # the official max_steps, used when the run length is unknown
 
 
-@dataclass(frozen=True)
-class IQLConfig:
-    """IQL hyper-parameters (defaults: the official code's MuJoCo locomotion config)."""
+class DecayFromRun:
+    """The IQL and EQL configs' automatic value: an unset ``decay_steps`` is the run's --steps
+    (as the official max_steps), resolved into the recorded config."""
 
+    def resolved(self, facts: RunFacts):
+        if self.decay_steps is not None:
+            return self
+        return dataclasses.replace(self, decay_steps=int(facts.steps))
+
+
+@dataclass(frozen=True)
+class IQLConfig(DecayFromRun):
+    """IQL: hyper-parameters (defaults: the official code's MuJoCo locomotion config)."""
+
+    beta_target: float = 3.0
+    """beta, the inverse temperature of the target policy's AWR weights exp(beta * (Q - V))
+    (the official locomotion config; larger = milder)."""
     actor_lr: float = 3e-4
     """Adam learning rate of the target policy (and, unless overridden, evaluation policies)."""
     critic_lr: float = 3e-4
@@ -77,8 +92,31 @@ class IQLConfig:
     """Cosine decay of the actor learning rate to 0 over ``decay_steps`` (the official
     opt_decay_schedule="cosine"); off: constant Adam lr."""
     decay_steps: int | None = None
-    """Length of the cosine decay (None: the run's --steps, as the official max_steps). A run
-    extended with --resume --steps keeps decaying over the new total."""
+    """Length of the cosine decay (default: the run's --steps, as the official max_steps;
+    recorded resolved, so a run extended with --resume --steps keeps this horizon and its
+    actor lr stays at 0 past it)."""
+    reward_scale: bool = True
+    """Hopper/HalfCheetah/Walker2d: rewards x 1000 / (max - min episode return), as the
+    official code does."""
+
+
+@dataclass(frozen=True)
+class AWRMCEPFields:
+    """What X-mcep adds to the IQL and EQL configs: evaluation policies extracted by AWR at
+    larger betas (milder) against the very same Q and V."""
+
+    beta_eval: tuple[float, ...] = (10.0,)
+    """beta of each evaluation policy, all trained at once (10: our choice; no IQL-MCEP or
+    EQL-MCEP code exists)."""
+    eval_actor_lr: float | None = None
+    """Adam learning rate of the evaluation policies (default: actor_lr; recorded resolved).
+    They follow the same cosine decay as the target policy."""
+
+
+@dataclass(frozen=True)
+class IQLMCEPConfig(AWRMCEPFields, IQLConfig):
+    """IQL-MCEP: IQL's critics, V and target policy, plus evaluation policies extracted by AWR
+    at larger betas (milder) against the very same Q and V."""
 
 
 class IQLState(NamedTuple):
@@ -158,11 +196,12 @@ def actor_optimizer(lr: float, decay_steps: int | None) -> optax.GradientTransfo
     )
 
 
-def resolve_decay_steps(actor_lr_decay: bool, decay_steps: int | None, run_steps: int | None):
-    """The cosine decay's length: None when off, else ``decay_steps``, else the run's length."""
+def resolve_decay_steps(actor_lr_decay: bool, decay_steps: int | None) -> int | None:
+    """The cosine decay's length: None when off, else ``decay_steps`` (a config built outside a
+    run, never resolved: the official 1M)."""
     if not actor_lr_decay:
         return None
-    return int(decay_steps or run_steps or DEFAULT_DECAY_STEPS)
+    return int(decay_steps or DEFAULT_DECAY_STEPS)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -184,7 +223,7 @@ def make_awr_algorithm(
     td_objective: Callable[[jax.Array], jax.Array],
     value_layer_norm: bool,
     beta_target: float,
-    default_eval_strength: float,
+    scales_rewards: bool,
     config,
 ) -> Algorithm:
     """IQL-style learner: V fit to min target-Q by ``value_objective(Q_t - V)`` (per sample,
@@ -281,7 +320,7 @@ def make_awr_algorithm(
         name=name,
         strength_name="beta",
         target_strength=beta_target,
-        default_eval_strength=default_eval_strength,
+        milder="larger",
         init=init,
         update=update,
         init_actor=init_actor,
@@ -292,7 +331,7 @@ def make_awr_algorithm(
         target_actor=lambda state: state.actor,
         deploy_params=lambda state, actor: actor,
         act=act,
-        scales_rewards=True,
+        scales_rewards=scales_rewards,
         # The target critics: the Q that V and the AWR weights are computed from.
         critic_params=lambda state: state.critic_target,
         q_value=lambda critic, obs, actions: critic_net.apply(critic, obs, actions).min(axis=0),
@@ -301,10 +340,8 @@ def make_awr_algorithm(
     )
 
 
-def make_iql(cfg: IQLConfig, beta_target: float = 3.0, run_steps: int | None = None) -> Algorithm:
-    """IQL; ``beta_target`` is the AWR inverse temperature of the target policy (official: 3),
-    ``run_steps`` the run's length (for the actor lr's cosine decay). The evaluation policies'
-    default beta, 10, is our choice (no IQL-MCEP code exists)."""
+def make_iql(cfg: IQLConfig) -> Algorithm:
+    """IQL as an :class:`Algorithm` (``cfg.decay_steps`` None: the official 1M updates)."""
     return make_awr_algorithm(
         name="iql",
         hidden=cfg.hidden,
@@ -314,11 +351,11 @@ def make_iql(cfg: IQLConfig, beta_target: float = 3.0, run_steps: int | None = N
         discount=cfg.discount,
         tau=cfg.tau,
         max_weight=cfg.max_weight,
-        decay_steps=resolve_decay_steps(cfg.actor_lr_decay, cfg.decay_steps, run_steps),
+        decay_steps=resolve_decay_steps(cfg.actor_lr_decay, cfg.decay_steps),
         value_objective=lambda diff: expectile_loss(diff, cfg.expectile),
         td_objective=lambda x: x**2,
         value_layer_norm=False,
-        beta_target=beta_target,
-        default_eval_strength=10.0,
+        beta_target=cfg.beta_target,
+        scales_rewards=cfg.reward_scale,
         config=cfg,
     )

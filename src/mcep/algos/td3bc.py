@@ -28,8 +28,11 @@ from mcep.nets import Critic, CriticEnsemble, DeterministicActor
 
 @dataclass(frozen=True)
 class TD3BCConfig:
-    """TD3+BC hyper-parameters (paper Table 6; defaults are the authors')."""
+    """TD3BC: hyper-parameters (paper Table 6; defaults are the authors')."""
 
+    alpha_target: float = 2.5
+    """alpha of the target policy: the weight of the Q term against the BC term (larger =
+    milder constraint)."""
     actor_lr: float = 3e-4
     """Adam learning rate of the target policy (and, unless overridden, evaluation policies)."""
     critic_lr: float = 3e-4
@@ -51,6 +54,20 @@ class TD3BCConfig:
     mean|Q1(s, a_data)| as the paper's text writes it ("data")."""
     normalize_states: bool = True
     """Standardise observations with the dataset's mean and std (+1e-3)."""
+    reward_scale: bool = True
+    """Hopper/HalfCheetah/Walker2d: rewards x 1000 / (max - min episode return), as the
+    authors' code does."""
+
+
+@dataclass(frozen=True)
+class TD3BCMCEPConfig(TD3BCConfig):
+    """TD3BC-MCEP: TD3BC's target policy and critic, plus evaluation policies trained with the
+    same loss at milder alphas (paper eq. 5)."""
+
+    alpha_eval: tuple[float, ...] = (10.0,)
+    """alpha of each evaluation policy, all trained at once against the one critic."""
+    eval_actor_lr: float | None = None
+    """Adam learning rate of the evaluation policies (default: actor_lr; recorded resolved)."""
 
 
 class TD3BCState(NamedTuple):
@@ -68,7 +85,8 @@ def first_critic(critic_params: Params) -> Params:
     return {"params": jax.tree.map(lambda x: x[0], inner)}
 
 
-def make_td3bc(cfg: TD3BCConfig, alpha_target: float = 2.5) -> Algorithm:
+def make_td3bc(cfg: TD3BCConfig) -> Algorithm:
+    alpha_target = cfg.alpha_target
     actor_opt = optax.adam(cfg.actor_lr)
     critic_opt = optax.adam(cfg.critic_lr)
     critic_net = CriticEnsemble(cfg.hidden, num=2)
@@ -161,7 +179,7 @@ def make_td3bc(cfg: TD3BCConfig, alpha_target: float = 2.5) -> Algorithm:
         name="td3bc",
         strength_name="alpha",
         target_strength=alpha_target,
-        default_eval_strength=10.0,
+        milder="larger",
         init=init,
         update=update,
         init_actor=init_actor,
@@ -172,7 +190,7 @@ def make_td3bc(cfg: TD3BCConfig, alpha_target: float = 2.5) -> Algorithm:
         deploy_params=lambda state, actor: actor,
         act=act,
         uses_state_normalization=cfg.normalize_states,
-        scales_rewards=True,
+        scales_rewards=cfg.reward_scale,
         # Action selection scores with the online critic, the one both actors train against
         # (the paper does not say which; TD3BC has no selection of its own).
         critic_params=lambda state: state.critic,
