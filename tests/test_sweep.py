@@ -129,18 +129,18 @@ def test_shards_skip_resume_extend_locks_and_report(hopper_random, tmp_path, cap
     listing = run(capsys, spec, "--list", "--shard", "1/2")
     assert "done (step 20/20)" in listing and "pending" in listing
 
-    # A live lock (this very process) keeps the job for its owner; a dead one is taken over.
-    lock = tmp_path / "sweep" / jobs[1].name / ".lock"
-    lock.parent.mkdir(parents=True)
-    lock.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
-    assert f"locked by pid {os.getpid()} on {socket.gethostname()}" in run(
-        capsys, spec, "--shard", "2/2"
-    )
+    # A live claim (this very process) keeps the job for its owner; a dead one is taken over.
+    claim = tmp_path / "sweep" / jobs[1].name / ".claim"
+    claim.parent.mkdir(parents=True)
+    claim.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "since": "t"}))
+    assert "running" in run(capsys, spec, "--list")
+    printed = run(capsys, spec, "--shard", "2/2")
+    assert f"skipped: {claim.parent}: being written by pid {os.getpid()}" in printed
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    lock.write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))
+    claim.write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid, "since": "t"}))
     assert "trained to step 20" in run(capsys, spec, "--shard", "2/2")
-    assert not lock.exists()
+    assert not claim.exists()
     assert run(capsys, spec).count("done already") == 2
 
     # Asking for more steps extends each job exactly as a longer run from scratch.

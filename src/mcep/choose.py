@@ -300,6 +300,13 @@ def _online_scores(run_dir: Path, step: int) -> dict[tuple[int, str, float], dic
     }
 
 
+def _diverged(run_dir: Path) -> list[int]:
+    from mcep.report import diverged_seeds, read_metrics
+
+    path = run_dir / "metrics.jsonl"
+    return sorted(diverged_seeds(read_metrics(path))) if path.is_file() else []
+
+
 def choose(args: ChooseConfig) -> dict:
     """Run FQE for every policy of ``args.run`` and return the result record."""
     import jax
@@ -330,8 +337,15 @@ def choose(args: ChooseConfig) -> dict:
     obs = data[0]
     starts = episode_start_rows(dataset.observations, dataset.next_observations, dataset.dones)
 
+    # Seeds that diverged in training (mcep train's guard) have no policy worth ranking.
+    gone = set(_diverged(run_dir))
+    keep = [i for i, seed in enumerate(cfg.run.seeds) if seed not in gone]
+    if not keep:
+        raise UserError(f"{run_dir}: every seed diverged in training; nothing to choose from")
+    seeds = [cfg.run.seeds[i] for i in keep]
+    states = jax.tree.map(lambda x: x[np.asarray(keep)], states)
     slots = agent.slots
-    n_seeds, n_slots = len(cfg.run.seeds), len(slots)
+    n_seeds, n_slots = len(seeds), len(slots)
     deploy = jax.vmap(agent.deploy_params)(states)  # (S, P, ...)
     flat = jax.tree.map(lambda x: x.reshape((n_seeds * n_slots, *x.shape[2:])), deploy)
     key = jax.random.PRNGKey(args.seed)
@@ -364,7 +378,7 @@ def choose(args: ChooseConfig) -> dict:
     policies = []
     for j, slot in enumerate(slots):
         fqe_mean, fqe_se = mean_stderr(v_start[:, j])
-        rows = [online.get((s, slot.role, slot.strength)) for s in cfg.run.seeds]
+        rows = [online.get((s, slot.role, slot.strength)) for s in seeds]
         if all(r is not None for r in rows):
             key_name = "normalized_score" if ref else "return_mean"
             score = mean_stderr([r[key_name] for r in rows])
@@ -408,7 +422,8 @@ def choose(args: ChooseConfig) -> dict:
         "env_id": facts["env_id"],
         "dataset": cfg.run.dataset,
         "checkpoint_step": step,
-        "seeds": list(cfg.run.seeds),
+        "seeds": seeds,
+        "diverged_seeds": sorted(gone),
         "strength_name": agent.base.strength_name,
         "criterion": "highest FQE value at the dataset's episode-start states (mean over seeds) "
         "among the policies whose FQE estimate converged (|drift| <= max_drift)",

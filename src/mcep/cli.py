@@ -122,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(func(rest) or 0)
     except UserError as err:
         print(f"mcep: error: {err}", file=sys.stderr)
+        return getattr(err, "exit_code", 2)
+    except OSError as err:  # a write that failed: full or read-only disk, permissions
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"mcep: error: {where}{err.strerror or err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("mcep: interrupted", file=sys.stderr)

@@ -41,6 +41,10 @@ class RunOptions:
     """Write a training row (means over the last updates) every this many updates."""
     keep_checkpoints: int = 2
     """How many of the latest checkpoints to keep (one is written at every evaluation)."""
+    q_bound: float | None = None
+    """Divergence guard: a seed whose critic's mean Q leaves [-q_bound, q_bound] (or any of
+    whose losses is not finite) is marked diverged and stops being recorded. Default: 10 x
+    max|r| / (1 - discount), r after reward scaling (recorded); 0: only non-finite values."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -156,6 +160,8 @@ def validate(cfg: TrainConfig) -> None:
             raise UserError(
                 f"--{name.replace('_', '-')} must be positive, got {getattr(run, name)}"
             )
+    if run.q_bound is not None and not run.q_bound >= 0:
+        raise UserError(f"--q-bound must be >= 0 (0: no bound), got {run.q_bound}")
     if run.keep_checkpoints < 1:
         raise UserError(f"--keep-checkpoints must be at least 1, got {run.keep_checkpoints}")
     if not run.seeds:

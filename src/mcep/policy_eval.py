@@ -80,7 +80,10 @@ def evaluate_states(agent, states, policy_fn, env_id, episodes, seed, key, deplo
 
     def act(obs):
         calls[0] += 1
-        return np.asarray(policy_fn(flat, obs, jax.random.fold_in(key, calls[0])))
+        actions = np.asarray(policy_fn(flat, obs, jax.random.fold_in(key, calls[0])))
+        # A diverged seed's policy may act NaN; its rows are dropped, and its environments
+        # get zeros so that the others' episodes are stepped unchanged.
+        return np.nan_to_num(actions, nan=0.0, posinf=0.0, neginf=0.0)
 
     result = evaluate_policies(env_id, act, n_seeds * n_slots, episodes, seed)
     returns = np.asarray(getattr(result, "returns", result))

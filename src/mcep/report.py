@@ -69,10 +69,25 @@ def read_metrics(path) -> list[dict]:
     return rows
 
 
+def diverged_seeds(rows: list[dict]) -> dict[int, dict]:
+    """seed -> its "diverged" event row (mcep train's divergence guard)."""
+    return {r["seed"]: r for r in rows if r.get("event") == "diverged"}
+
+
+def diverged_note(rows: list[dict]) -> str:
+    found = diverged_seeds(rows)
+    if not found:
+        return ""
+    parts = [f"seed {s} at step {r['step']} ({r['reason']})" for s, r in sorted(found.items())]
+    return "Diverged, left out of every mean: " + "; ".join(parts) + "."
+
+
 def score_summary(rows: list[dict]) -> list[dict]:
     """Per policy (role, strength): mean +- standard error over seeds of the last evaluation's
-    normalised score (or return, without reference scores), and of each seed's best one."""
-    evals = [r for r in rows if "policy" in r]
+    normalised score (or return, without reference scores), and of each seed's best one.
+    Seeds that diverged are left out (``diverged``: their seeds)."""
+    gone = diverged_seeds(rows)
+    evals = [r for r in rows if "policy" in r and r["seed"] not in gone]
     if not evals:
         return []
     key = "normalized_score" if evals[0].get("normalized_score") is not None else "return_mean"
@@ -97,6 +112,7 @@ def score_summary(rows: list[dict]) -> list[dict]:
                 "best": mean_stderr(best),
                 "reference_scores": mine[0].get("reference_scores"),
                 "env_id": mine[0].get("env_id"),
+                "diverged": sorted(gone),
             }
         )
     return out
@@ -132,7 +148,8 @@ def plot_curves(rows: list[dict], path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    evals = [r for r in rows if "policy" in r]
+    gone = diverged_seeds(rows)
+    evals = [r for r in rows if "policy" in r and r["seed"] not in gone]
     key = (
         "normalized_score"
         if evals and evals[0].get("normalized_score") is not None
@@ -182,6 +199,8 @@ def main(argv: list[str]) -> int:
     out = Path(cfg.out) if cfg.out else run
     out.mkdir(parents=True, exist_ok=True)
     text = summary_markdown(score_summary(rows), f"{run.name}")
+    if diverged_note(rows):
+        text += "\n" + diverged_note(rows) + "\n"
     (out / "summary.md").write_text(text)
     if any("policy" in r for r in rows):
         plot_curves(rows, out / "curves.png")
@@ -253,6 +272,7 @@ def compare_runs(
             f"- `{run}`: {algo} on {label} ({s0['env_id']}), step {s0['step']}, {s0['seeds']} "
             f"seeds, {s0['episodes']} episodes per evaluation, reference scores: "
             f"{s0['reference_scores'] or 'none (raw returns)'}"
+            + (f"; diverged seeds left out: {s0['diverged']}" if s0["diverged"] else "")
         )
     if not cells:
         raise UserError("no run has an evaluation yet")

@@ -109,7 +109,11 @@ def load_latest(run_dir: Path):
 
 
 def _jsonable(x: Any) -> Any:
-    return float(x) if isinstance(x, np.floating | float) else x
+    """Plain JSON: numpy floats as floats; a non-finite one (which valid JSON cannot hold) as
+    null. The divergence guard keeps them out of every row it lets through."""
+    if isinstance(x, np.floating | float):
+        return float(x) if np.isfinite(x) else None
+    return x
 
 
 class MetricsLog:
@@ -136,10 +140,23 @@ class MetricsLog:
         atomic_write_bytes(self.path, lambda f: f.write(keep.encode()))
 
     def write(self, rows: list[dict]) -> None:
-        with self.path.open("a") as f:
-            for row in rows:
-                f.write(json.dumps({k: _jsonable(v) for k, v in row.items()}) + "\n")
-            f.flush()
+        """Append ``rows`` in one write(2) call: a kill lands before or after it, never in the
+        middle of a line (a run resumed after a kill also drops a cut line, see drop_rows)."""
+        import os
+
+        if not rows:
+            return
+        text = "".join(
+            json.dumps({k: _jsonable(v) for k, v in row.items()}, allow_nan=False) + "\n"
+            for row in rows
+        ).encode()
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            view = memoryview(text)
+            while view:
+                view = view[os.write(fd, view) :]
+        finally:
+            os.close(fd)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -25,19 +25,19 @@ Jobs are numbered in a fixed order, so ``--shard K/N`` gives machine K of N the 
 ``K-1, K-1+N, ...`` with no coordination: copy the file to every machine, run one shard on
 each, then bring the job directories together and ``--report``. A job that is done is
 skipped; one that was interrupted continues from its checkpoint, exactly (``mcep train
---resume``); one whose file asks for more steps is extended. On a shared file system a lock
-file keeps two processes off the same job. ``--commands`` prints each job as an
-``mcep train`` command instead, for a scheduler of your own.
+--resume``); one whose file asks for more steps is extended. On a shared file system the
+run directory's claim (``mcep.rundir.RunClaim``) keeps two processes off the same job.
+``--commands`` prints each job as an ``mcep train`` command instead, for a scheduler of your
+own. A job whose seeds diverged is reported, and the sweep exits non-zero at the end.
 """
 
 from __future__ import annotations
 
 import itertools
 import json
-import os
 import re
 import shlex
-import socket
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -169,56 +169,19 @@ def in_shard(job: Job, shard: tuple[int, int]) -> bool:
 def job_status(job: Job) -> tuple[str, int]:
     """("pending" | "running" | "partial" | "done", latest checkpoint step)."""
     from mcep import checkpoint as ckpt
+    from mcep.rundir import claim_owner, owner_alive
 
     out = Path(job.config.run.out)
     found = ckpt.list_checkpoints(out / "checkpoints")
     step = found[-1][0] if found else 0
-    if (out / ".lock").exists() and _lock_alive(out / ".lock"):
+    owner = claim_owner(out)
+    if owner is not None and owner_alive(owner):
         return "running", step
     if step >= job.config.run.steps:
         return "done", step
     if step > 0 or (out / "config.json").exists():
         return "partial", step
     return "pending", 0
-
-
-def _lock_alive(lock: Path) -> bool:
-    """False for a lock left by a dead process of this host (others: assume alive)."""
-    try:
-        owner = json.loads(lock.read_text())
-    except (OSError, json.JSONDecodeError):
-        return True
-    if owner.get("host") != socket.gethostname():
-        return True
-    try:
-        os.kill(int(owner["pid"]), 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, KeyError, ValueError):
-        return True
-    return True
-
-
-def _locked_message(lock: Path) -> str:
-    try:
-        owner = json.loads(lock.read_text())
-        who = f"pid {owner['pid']} on {owner['host']}"
-    except (OSError, json.JSONDecodeError, KeyError):
-        who = "another process"
-    return f"skipped: locked by {who} ({lock}; delete it if that process is gone)"
-
-
-def _take_lock(lock: Path) -> bool:
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    if lock.exists() and not _lock_alive(lock):
-        lock.unlink(missing_ok=True)
-    try:
-        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-    except FileExistsError:
-        return False
-    with os.fdopen(fd, "w") as f:
-        json.dump({"host": socket.gethostname(), "pid": os.getpid()}, f)
-    return True
 
 
 def _check_same_config(job: Job) -> None:
@@ -244,27 +207,25 @@ def train_command(job: Job) -> str:
     return " ".join(["mcep", "train", *(shlex.quote(a) for a in flags_of(job.config))])
 
 
-def run_job(job: Job, progress: bool) -> str:
-    """Train, continue or extend one job; returns what happened."""
-    from mcep.train import train
+def run_job(job: Job, progress: bool) -> tuple[bool, str]:
+    """Train, continue or extend one job: (ok, what happened). Its run directory is claimed
+    for the time (mcep.rundir.RunClaim): a job that another process is writing is skipped."""
+    from mcep.rundir import Claimed
+    from mcep.train import Diverged, train
 
     status, step = job_status(job)
     if status == "done":
-        return f"done already (step {step})"
-    if status == "running":
-        return _locked_message(Path(job.config.run.out) / ".lock")
+        return True, f"done already (step {step})"
     _check_same_config(job)
     out = Path(job.config.run.out)
-    lock = out / ".lock"
-    if not _take_lock(lock):
-        return _locked_message(lock)
     try:
-        resume = (out / "config.json").exists()
-        train(job.config, resume=resume, progress=progress)  # config.json gets the new steps
-        steps = job.config.run.steps
-        return f"trained to step {steps}" + (f" (from step {step})" if step else "")
-    finally:
-        lock.unlink(missing_ok=True)
+        train(job.config, resume=(out / "config.json").exists(), progress=progress)
+    except Claimed as err:
+        return True, f"skipped: {err}"
+    except Diverged as err:
+        return False, str(err)
+    steps = job.config.run.steps
+    return True, f"trained to step {steps}" + (f" (from step {step})" if step else "")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -354,7 +315,15 @@ def main(argv: list[str]) -> int:
             write_made_by(args.out, f"Sweep {args.spec}", "mcep sweep", argv, text)
         return 0
     print(f"{args.spec}: shard {shard[0]}/{shard[1]} has {len(mine)} of {len(jobs)} jobs")
+    failed = []
     for j in mine:
         print(f"[job {j.index}] {j.name}: starting", flush=True)
-        print(f"[job {j.index}] {j.name}: {run_job(j, args.progress)}", flush=True)
+        ok, what = run_job(j, args.progress)
+        print(f"[job {j.index}] {j.name}: {what}", flush=True)
+        if not ok:
+            failed.append(j)
+    if failed:
+        names = ", ".join(f"{j.index} ({j.name})" for j in failed)
+        print(f"mcep sweep: {len(failed)} job(s) diverged: {names}", file=sys.stderr)
+        return 1
     return 0

@@ -31,6 +31,16 @@ from mcep.policy_eval import (
 from mcep.rundir import MetricsLog, load_run_config, write_record
 
 
+def default_q_bound(cfg: TrainConfig, prepared) -> float:
+    """10 x the largest |Q| the data allows, max|r| / (1 - discount) in training reward units
+    (0, no bound, for algorithms without a discount: BC)."""
+    discount = getattr(cfg.params, "discount", None)
+    if discount is None or not 0 <= discount < 1:
+        return 0.0
+    r_max = float(np.abs(prepared.arrays[2]).max()) if prepared.arrays[2].size else 0.0
+    return 10.0 * max(r_max, 1e-3) / (1.0 - discount)
+
+
 class Run:
     """Everything a training run needs, built from its config (fresh or resumed)."""
 
@@ -73,6 +83,9 @@ class Run:
             self.agent.base.scales_rewards,
             env_family(self.env_id),
         )
+        if cfg.run.q_bound is None:
+            run_opts = dataclasses.replace(cfg.run, q_bound=default_q_bound(cfg, self.prepared))
+            self.cfg = cfg = dataclasses.replace(cfg, run=run_opts)
         self.ref = reference_scores(
             self.env_id, self.dataset.ref_min_score, self.dataset.ref_max_score
         )
@@ -181,14 +194,131 @@ class TrainWindow:
         )
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) -> Path:
-    """Run (or continue) training; returns the run directory."""
+class Diverged(UserError):
+    """Some seeds of a run diverged; their records stop there, the other seeds' are complete."""
+
+    exit_code = 3
+
+
+class DivergenceGuard:
+    """Marks a seed *diverged* when, in a chunk's per-step metrics, any value is not finite or
+    the critic's mean Q leaves [-q_bound, q_bound] (q_bound 0: no bound).
+
+    ``diverged`` maps seed -> {"step", "reason", "healthy_checkpoint"}: the first update after
+    which it was caught, why, and the last checkpoint written before it (None: none yet). It is
+    saved in every checkpoint, so a resumed run knows.
+    """
+
+    def __init__(self, seeds: tuple[int, ...], q_bound: float, diverged: dict | None = None):
+        self.seeds = seeds
+        self.q_bound = q_bound
+        self.diverged: dict[int, dict] = {int(k): v for k, v in (diverged or {}).items()}
+
+    def check(self, metrics: dict, start: int, length: int, healthy: int | None) -> list[dict]:
+        """Event rows of the seeds that diverged in the chunk of ``length`` updates from
+        ``start`` (metrics: name -> (length, seeds, ...))."""
+        events = []
+        for i, seed in enumerate(self.seeds):
+            if seed in self.diverged:
+                continue
+            first: tuple[int, str] | None = None
+            for name in sorted(metrics):
+                values = np.asarray(metrics[name][:length, i], np.float64).reshape(length, -1)
+                bad = ~np.isfinite(values).all(axis=1)
+                why = f"{name} is not finite"
+                if name == "q_mean" and self.q_bound > 0 and not bad.any():
+                    bad = np.abs(values[:, 0]) > self.q_bound
+                    if bad.any():
+                        q = values[int(np.argmax(bad)), 0]
+                        why = f"|q_mean| {abs(q):.3g} exceeds the bound {self.q_bound:.3g}"
+                if bad.any() and (first is None or int(np.argmax(bad)) < first[0]):
+                    first = (int(np.argmax(bad)), why)
+            if first is not None:
+                step = start + first[0] + 1
+                self.diverged[seed] = {
+                    "step": step,
+                    "reason": first[1],
+                    "healthy_checkpoint": healthy,
+                }
+                events.append({"step": step, "seed": seed, "event": "diverged", "reason": first[1]})
+        return events
+
+    def healthy_rows(self, rows: list[dict]) -> list[dict]:
+        return [r for r in rows if r["seed"] not in self.diverged]
+
+    def kept_checkpoints(self) -> set[int]:
+        return {d["healthy_checkpoint"] for d in self.diverged.values()} - {None}
+
+    def message(self, out: Path) -> str:
+        parts = []
+        for seed, d in sorted(self.diverged.items()):
+            kept = d["healthy_checkpoint"]
+            where = f"last healthy checkpoint: step {kept}" if kept else "no healthy checkpoint"
+            parts.append(f"seed {seed} at step {d['step']} ({d['reason']}; {where})")
+        rest = len(self.seeds) - len(self.diverged)
+        tail = f"the other {rest} seed(s) trained to the end" if rest else "no seed is left"
+        return f"{out}: diverged: {'; '.join(parts)}; {tail}"
+
+
+def load_resume_point(run: Run, states):
+    """(step, states, checkpoint meta) of the newest checkpoint that loads. A damaged one (cut
+    short, corrupt) is renamed ``*.npz.damaged`` with a warning and the one before it is used;
+    none at all that loads: an error (with no checkpoint at all: start from 0)."""
+    import warnings
+
+    from mcep import checkpoint as ckpt
+    from mcep.errors import McepWarning
+
+    found = ckpt.list_checkpoints(run.ckpt_dir)
+    for step, path in reversed(found):
+        try:
+            tree, meta = ckpt.load(path, run.checkpoint_tree(states))
+        except Exception as err:  # noqa: BLE001 - any unreadable file: zip, npz, JSON, shapes
+            damaged = path.with_name(path.name + ".damaged")
+            path.replace(damaged)
+            warnings.warn(
+                f"{path}: damaged checkpoint ({type(err).__name__}: {err}); moved to "
+                f"{damaged.name}, resuming from the one before it",
+                McepWarning,
+                stacklevel=2,
+            )
+            continue
+        return step, tree["agent"], meta
+    if found:
+        raise UserError(f"{run.ckpt_dir}: no checkpoint can be read; the run cannot resume")
+    return 0, states, {}
+
+
+def train(
+    cfg: TrainConfig, resume: bool = False, progress: bool | None = None, force: bool = False
+) -> Path:
+    """Run (or continue) training as the run directory's only writer; returns it."""
+    from mcep.rundir import RunClaim
+
+    run = Run(cfg)  # every check that needs no file of the run: nothing is written before
+    existed = run.out.exists()
+    try:
+        with RunClaim(run.out, force=force):
+            return _train_claimed(run, resume, progress)
+    except UserError as err:
+        if not existed and not isinstance(err, Diverged):
+            _remove_if_empty(run.out)
+        raise
+
+
+def _remove_if_empty(directory: Path) -> None:
+    try:
+        directory.rmdir()
+    except OSError:
+        pass
+
+
+def _train_claimed(run: Run, resume: bool, progress: bool | None) -> Path:
     import jax
 
     from mcep import checkpoint as ckpt
     from mcep.envs.scores import normalized_score
 
-    run = Run(cfg)
     cfg, opts = run.cfg, run.cfg.run  # resolved
     out, agent = run.out, run.agent
     log = MetricsLog(out / "metrics.jsonl")
@@ -196,13 +326,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
         raise UserError(f"{out}: already holds a run; use --resume {out} or another --out")
     states = run.initial_states()
     window = TrainWindow()
-    start = 0
+    start, meta = 0, {}
     if resume:
-        found = ckpt.list_checkpoints(run.ckpt_dir)
-        if found:
-            start, path = found[-1]
-            tree, meta = ckpt.load(path, run.checkpoint_tree(states))
-            states = tree["agent"]
+        start, states, meta = load_resume_point(run, states)
+        if start:
             window = TrainWindow.from_json(meta.get("window", {}))
             prev_steps = int(meta.get("steps", start))
             log.truncate_after(start)
@@ -220,6 +347,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
                 )
         else:
             log.truncate_after(-1)
+    guard = DivergenceGuard(run.seeds, opts.q_bound, meta.get("diverged"))
     write_record(out, cfg, run.facts())
 
     data = tuple(jax.device_put(a) for a in run.prepared.arrays)
@@ -244,18 +372,24 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
     postfix: dict[str, str] = {}
     prev = start
     for boundary in schedule(start, opts.steps, opts.log_every, opts.eval_every):
+        if len(guard.diverged) == len(run.seeds):
+            break  # nothing healthy left to train
         states, metrics = chunk_fn(states, run.seed_keys, np.int32(prev), np.int32(boundary), data)
         length = boundary - prev
+        metrics = jax.tree.map(np.asarray, metrics)
+        latest = ckpt.list_checkpoints(run.ckpt_dir)
+        log.write(guard.check(metrics, prev, length, latest[-1][0] if latest else None))
         due = np.asarray(agent.base.policy_update_due(np.arange(prev, boundary)), bool)
-        window.add(jax.tree.map(np.asarray, metrics), length, due)
+        window.add(metrics, length, due)
         if boundary % opts.log_every == 0 or boundary == opts.steps:
-            log.write(window.rows(boundary, run.seeds))
+            log.write(guard.healthy_rows(window.rows(boundary, run.seeds)))
             if boundary % opts.log_every == 0:
                 window.clear()
         bar.update(length)
         prev = boundary
         if boundary % opts.eval_every == 0 or boundary == opts.steps:
             rows = evaluation_rows(run, states, policy_fn, boundary, normalized_score, ref_label)
+            rows = guard.healthy_rows(rows)
             log.write(rows)
             for r in rows:
                 if r["seed"] == run.seeds[0]:
@@ -263,8 +397,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = None) 
                     val = r["normalized_score"]
                     postfix[key] = f"{val:.1f}" if val is not None else f"{r['return_mean']:.0f}"
             bar.set_postfix(postfix)
-            save_checkpoint(run, states, boundary, window)
+            save_checkpoint(run, states, boundary, window, guard)
     bar.close()
+    if guard.diverged:
+        raise Diverged(guard.message(out))
     return out
 
 
@@ -313,7 +449,9 @@ def evaluation_rows(run: Run, states, policy_fn, step: int, normalized_score, re
     return rows
 
 
-def save_checkpoint(run: Run, states, step: int, window: TrainWindow) -> None:
+def save_checkpoint(run: Run, states, step: int, window: TrainWindow, guard) -> None:
+    """Checkpoint at ``step``; older ones beyond --keep-checkpoints go, except the last healthy
+    one of each diverged seed."""
     from mcep import checkpoint as ckpt
 
     path = ckpt.checkpoint_path(run.ckpt_dir, step)
@@ -323,10 +461,13 @@ def save_checkpoint(run: Run, states, step: int, window: TrainWindow) -> None:
         "seeds": list(run.seeds),
         "algo": run.cfg.algo,
         "window": window.to_json(),
+        "diverged": {str(k): v for k, v in guard.diverged.items()},
     }
     ckpt.save(path, run.checkpoint_tree(states), meta)
-    for _, old in ckpt.list_checkpoints(run.ckpt_dir)[: -max(run.cfg.run.keep_checkpoints, 1)]:
-        old.unlink()
+    kept = guard.kept_checkpoints()
+    for old_step, old in ckpt.list_checkpoints(run.ckpt_dir)[: -run.cfg.run.keep_checkpoints]:
+        if old_step not in kept:
+            old.unlink()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -343,6 +484,9 @@ class ResumeConfig:
     """New total number of updates (default: the run's own)."""
     progress: bool = True
     """Show a progress bar."""
+    force: bool = False
+    """Take over the run directory's claim even if it names a live process or another host
+    (only when that process is known to be gone: two writers corrupt a run)."""
 
 
 @dataclass
@@ -355,6 +499,9 @@ class FromConfig:
     """Run directory of the new run (must not hold a run)."""
     progress: bool = True
     """Show a progress bar."""
+    force: bool = False
+    """Take over the run directory's claim even if it names a live process or another host
+    (only when that process is known to be gone: two writers corrupt a run)."""
 
 
 def usage() -> str:
@@ -364,6 +511,10 @@ def usage() -> str:
         "usage: mcep train ALGO [OPTIONS]             train ALGO (its flags: mcep train ALGO -h)",
         "       mcep train --resume DIR [--steps M]   continue a killed run, or extend one",
         "       mcep train --config RUN/config.json --out NEW   re-create a recorded run",
+        "",
+        "A run directory has one writer: a second process is refused (--force takes over a",
+        "claim whose process is gone; a dead one on this host is taken over by itself). A seed",
+        "whose critic diverges (--q-bound) stops being recorded; the run then exits with 3.",
         "",
         "algorithms (X-mcep: X's target policy and critic, plus MCEP evaluation policies):",
     ]
@@ -397,7 +548,7 @@ def main(argv: list[str]) -> int:
             run = dataclasses.replace(run, steps=rc.steps)
         cfg = dataclasses.replace(cfg, run=run)
         _note_schedule_horizon(cfg)
-        out = train(cfg, resume=True, progress=rc.progress)
+        out = train(cfg, resume=True, progress=rc.progress, force=rc.force)
     elif any(a == "--config" or a.startswith("--config=") for a in argv):
         fc = tyro.cli(FromConfig, args=argv, prog="mcep train")
         from mcep.config import from_json
@@ -405,7 +556,7 @@ def main(argv: list[str]) -> int:
 
         cfg = from_json(read_json(Path(fc.config)), where=fc.config)
         cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, out=fc.out))
-        out = train(cfg, progress=fc.progress)
+        out = train(cfg, progress=fc.progress, force=fc.force)
     elif argv[0].startswith("-"):
         if argv[0] == "--algo" or argv[0].startswith("--algo="):
             raise UserError("mcep train takes the algorithm as its first word: mcep train ALGO ...")
@@ -415,7 +566,8 @@ def main(argv: list[str]) -> int:
     else:
         from mcep.config import parse_train
 
-        cfg = parse_train(argv[0], argv[1:])
-        out = train(cfg)
+        force = "--force" in argv  # not a setting of the run: never recorded
+        cfg = parse_train(argv[0], [a for a in argv[1:] if a != "--force"])
+        out = train(cfg, force=force)
     print(f"run written to {out}")
     return 0
