@@ -13,8 +13,8 @@ import jax
 import jax.numpy as jnp
 
 
-# The MCEP authors' code initialises every layer, outputs included, orthogonally with gain
-# sqrt(2) and zero bias (REFERENCE.md).
+# Every layer, outputs included, starts orthogonal with gain sqrt(2) and zero bias, as in the
+# MCEP authors' code.
 def default_init(scale: float = 2.0**0.5):
     return unbatched_orthogonal(scale)
 

@@ -1,4 +1,4 @@
-"""Diffusion Q-learning (Wang, Hunt & Zhou, 2023) as its public code runs it (REFERENCE.md).
+"""Diffusion Q-learning (Wang, Hunt & Zhou, 2023) as its public code runs it.
 
 Target policy: a conditional diffusion model over actions (T = 5 denoising steps, VP beta
 schedule, epsilon prediction, x0 clipped to the action range). Its loss is

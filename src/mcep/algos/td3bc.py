@@ -1,4 +1,4 @@
-"""TD3+BC (Fujimoto & Gu, 2021) as the MCEP authors ran it (REFERENCE.md, paper eq. 4).
+"""TD3+BC (Fujimoto & Gu, 2021) as the MCEP authors' code runs it (paper eq. 4).
 
 Critic: clipped double-Q with TD3 target smoothing. Target policy: deterministic actor with
 loss  -lambda * Q1(s, pi(s)) + mean((pi(s) - a)^2),  lambda = alpha / stop_grad(mean|Q1|).
