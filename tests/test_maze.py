@@ -26,14 +26,31 @@ from mcep.experiments.maze import (
     constrained_actor_critic,
     empirical_model,
     evaluate_on_data,
-    evaluate_on_data_iterative,
-    kl_objective,
     kl_policy_improvement,
     main,
     run_maze,
 )
 
 SEEDS = range(5)
+
+
+def kl_objective(pi: np.ndarray, q: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """``-E_{a~pi} q(a) + w KL(b || pi)`` along the last axis (inf where pi = 0 < b)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kl = np.where(b > 0, b * (np.log(b) - np.log(pi)), 0.0)
+    return -(pi * q).sum(axis=-1) + w * kl.sum(axis=-1)
+
+
+def evaluate_on_data_iterative(model, pi: np.ndarray, gamma: float, tol: float = 1e-12):
+    """evaluate_on_data's fixed point by repeated TD backups from Q = 0, to check its solve."""
+    Q = np.zeros(model.counts.shape)
+    for _ in range(100_000):
+        V = (pi * Q).sum(axis=1)
+        Q_new = model.reward + gamma * model.cont @ V
+        if np.max(np.abs(Q_new - Q)) < tol:
+            return Q_new
+        Q = Q_new
+    raise RuntimeError("TD evaluation did not converge")
 
 
 # ---------------------------------------------------------------- exact solvers

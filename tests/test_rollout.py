@@ -11,7 +11,6 @@ from mcep.rollout import (
     EvalResult,
     clear_env_cache,
     evaluate_policies,
-    evaluate_policy,
     rollout_policies,
 )
 
@@ -157,20 +156,6 @@ def test_non_finite_actions_of_finished_episodes_are_ignored():
     act.calls = 0
     res = rollout_policies(IP, act, 1, 2, 0, 20)
     assert res.lengths[0, 0] <= 5 and res.lengths[0, 1] == 20
-
-
-def test_evaluate_policy_single():
-    seen = []
-
-    def act_single(obs):
-        seen.append(obs.shape)
-        return linear(SHAKY)(obs)
-
-    rets = evaluate_policy(IP, act_single, 3, seed=2, max_episode_steps=120)
-    assert rets.shape == (3,)
-    assert set(seen) == {(3, 4)}
-    seq, _ = sequential(IP, linear(SHAKY), 3, seed=2, max_episode_steps=120)
-    assert rets.tolist() == seq.tolist()
 
 
 def test_progress_bar_runs():

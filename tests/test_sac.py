@@ -53,11 +53,10 @@ def test_numpy_policy_matches_jax_actor():
     state = S.init(sac, jax.random.PRNGKey(0))
     obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
     pol = S.NumpyPolicy(S.actor_arrays(state.actor), np.array([-2.0]), np.array([2.0]))
-    np.testing.assert_allclose(
-        pol.act(obs), np.asarray(S.deterministic_action(sac, state.actor, obs)), atol=1e-5
-    )
-    eps = np.random.default_rng(1).normal(size=(5, 1)).astype(np.float32)
     mean, log_std = sac.actor_net.apply(state.actor, obs)
+    deterministic = np.tanh(mean) * np.asarray(sac.bounds.scale) + np.asarray(sac.bounds.bias)
+    np.testing.assert_allclose(pol.act(obs), deterministic, atol=1e-5)
+    eps = np.random.default_rng(1).normal(size=(5, 1)).astype(np.float32)
     a_j, lp_j = S.squash(mean, log_std, eps, sac.bounds)
     a_n, lp_n = pol.sample(obs, eps)
     np.testing.assert_allclose(a_n, a_j, atol=1e-5)

@@ -34,7 +34,6 @@ __all__ = [
     "EvalResult",
     "clear_env_cache",
     "evaluate_policies",
-    "evaluate_policy",
     "rollout_policies",
 ]
 
@@ -278,30 +277,3 @@ def evaluate_policies(
         progress=progress,
         env_kwargs=env_kwargs,
     ).returns
-
-
-def evaluate_policy(
-    env_id: str,
-    act_single: Callable[[np.ndarray], np.ndarray],
-    episodes: int,
-    seed: int,
-    max_episode_steps: int | None = None,
-    *,
-    progress: bool = False,
-    env_kwargs: dict | None = None,
-) -> np.ndarray:
-    """One policy: ``act_single`` maps ``(episodes, obs_dim)`` -> ``(episodes, act_dim)``.
-
-    Returns the episode returns, float64 ``(episodes,)``.
-    """
-    act = lambda obs: np.asarray(act_single(obs[0]))[None]
-    return evaluate_policies(
-        env_id,
-        act,
-        1,
-        episodes,
-        seed,
-        max_episode_steps,
-        progress=progress,
-        env_kwargs=env_kwargs,
-    )[0]

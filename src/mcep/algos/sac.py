@@ -181,11 +181,6 @@ def sample_action(sac: SAC, actor_params, obs: jax.Array, key: jax.Array):
     return squash(mean, log_std, eps, sac.bounds)
 
 
-def deterministic_action(sac: SAC, actor_params, obs: jax.Array) -> jax.Array:
-    mean, _ = sac.actor_net.apply(actor_params, obs)
-    return jnp.tanh(mean) * sac.bounds.scale + sac.bounds.bias
-
-
 # ---------------------------------------------------------------- losses
 
 

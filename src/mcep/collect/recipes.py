@@ -107,25 +107,6 @@ def ref_min_score(env_id: str, episodes: int = 100, policies: Path | None = None
     return random_reference(env_id, episodes)
 
 
-def write_random_reference(env_id: str, episodes: int = 100, policies: Path | None = None):
-    """Measure and cache the uniform-random reference return of ``env_id``."""
-    score = random_reference(env_id, episodes)
-    path = policy_stem(env_id, "random", policies).with_suffix(".json")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(
-        path,
-        {
-            "env_id": env_id,
-            "algorithm": "uniform-random",
-            "ref_min_score": score,
-            "ref_episodes": episodes,
-            "ref_seed": REF_SEED,
-            "note": "mean return of uniform-random actions; episode i reset with ref_seed + i",
-        },
-    )
-    return score
-
-
 def ref_max_score(env_id: str, episodes: int = 100, policies: Path | None = None):
     """Expert deterministic mean return (cached in expert.json); None without an expert."""
     stem = policy_stem(env_id, "expert", policies)

@@ -38,14 +38,6 @@ FAMILY_TO_ID: dict[str, str] = {
     "humanoid": "Humanoid-v5",
 }
 
-_TOKEN_ALIASES: dict[str, str] = {
-    "hopper": "hopper",
-    "halfcheetah": "halfcheetah",
-    "walker2d": "walker2d",
-    "ant": "ant",
-    "humanoid": "humanoid",
-}
-
 _SILENCED_MUJOCO_WARNINGS = ("settotalmass",)
 
 
@@ -62,8 +54,8 @@ def env_family(env_id: str | None) -> str | None:
     text = str(env_id).lower().replace("half_cheetah", "halfcheetah")
     text = text.replace("half-cheetah", "halfcheetah")
     for token in re.split(r"[^a-z0-9]+", text):
-        if token in _TOKEN_ALIASES:
-            return _TOKEN_ALIASES[token]
+        if token in FAMILY_TO_ID:
+            return token
     return None
 
 

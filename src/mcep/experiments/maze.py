@@ -90,13 +90,6 @@ def behavior_policy(data: TabularDataset, n_states: int, n_actions: int, prior: 
     return b, counts
 
 
-def kl_objective(pi: np.ndarray, q: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
-    """``-E_{a~pi} q(a) + w KL(b || pi)`` along the last axis (inf where pi = 0 < b)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        kl = np.where(b > 0, b * (np.log(b) - np.log(pi)), 0.0)
-    return -(pi * q).sum(axis=-1) + w * kl.sum(axis=-1)
-
-
 def kl_policy_improvement(Q: np.ndarray, b: np.ndarray, w: float, iters: int = 200) -> np.ndarray:
     """Exact ``argmin_pi E_{a~pi}[-Q(s,a)] + w KL(b(.|s) || pi(.|s))`` for every state.
 
@@ -161,20 +154,6 @@ def evaluate_on_data(model: EmpiricalModel, pi: np.ndarray, gamma: float) -> np.
     M = np.einsum("sat,tb->satb", model.cont, pi).reshape(S * A, S * A)
     q = np.linalg.solve(np.eye(S * A) - gamma * M, model.reward.reshape(-1))
     return q.reshape(S, A)
-
-
-def evaluate_on_data_iterative(
-    model: EmpiricalModel, pi: np.ndarray, gamma: float, tol: float = 1e-12, max_iter: int = 100_000
-) -> np.ndarray:
-    """The same fixed point by repeated TD backups from Q = 0 (slower; used to check the solve)."""
-    Q = np.zeros(model.counts.shape)
-    for _ in range(max_iter):
-        V = (pi * Q).sum(axis=1)
-        Q_new = model.reward + gamma * model.cont @ V
-        if np.max(np.abs(Q_new - Q)) < tol:
-            return Q_new
-        Q = Q_new
-    raise RuntimeError("TD evaluation did not converge")
 
 
 @dataclass(frozen=True)
