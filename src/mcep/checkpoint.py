@@ -3,14 +3,24 @@
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
+
+# Re-exported: the training loop, report and choose write their files with it.
+from mcep.io_util import atomic_write_bytes, default_file_mode
+
+__all__ = [
+    "atomic_write_bytes",
+    "checkpoint_path",
+    "default_file_mode",
+    "list_checkpoints",
+    "load",
+    "save",
+]
 
 _META = "__meta__"
 
@@ -18,30 +28,6 @@ _META = "__meta__"
 def _names(tree: Any) -> list[str]:
     paths = jax.tree_util.tree_flatten_with_path(tree)[0]
     return [jax.tree_util.keystr(p) for p, _ in paths]
-
-
-def default_file_mode() -> int:
-    """0o666 less the umask: what a plain open() would give (mkstemp gives 0o600)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
-
-
-def atomic_write_bytes(path: Path, write) -> None:
-    """Run ``write(fileobj)`` into a temp file beside ``path``, then rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, default_file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def save(path: Path, tree: Any, meta: dict | None = None) -> None:

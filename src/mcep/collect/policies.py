@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ import numpy as np
 
 from mcep.algos.sac import NumpyPolicy
 from mcep.errors import UserError
+from mcep.io_util import atomic_write_bytes
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets" / "policies"
 # reset seeds of deterministic evaluations and reference returns: their own stream, fixed
@@ -41,28 +41,19 @@ def arrays_sha256(arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
-
-
 def save_policy(path_stem: Path, arrays: dict[str, np.ndarray], info: dict[str, Any]) -> None:
     """Write ``<stem>.npz`` and ``<stem>.json`` (the json gets the weights' sha256)."""
     path_stem.parent.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.asarray(v, np.float32) for k, v in arrays.items()}
     info = {**info, "weights_sha256": arrays_sha256(arrays)}
 
-    def _npz(tmp: Path) -> None:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-
-    _atomic_write(path_stem.with_suffix(".npz"), _npz)
+    atomic_write_bytes(path_stem.with_suffix(".npz"), lambda f: np.savez(f, **arrays))
     write_json(path_stem.with_suffix(".json"), info)
 
 
 def write_json(path: Path, obj: Any) -> None:
-    _atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=1, sort_keys=True)))
+    text = json.dumps(obj, indent=1, sort_keys=True)
+    atomic_write_bytes(path, lambda f: f.write(text.encode()))
 
 
 def load_policy(path_stem: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:

@@ -38,6 +38,7 @@ import tyro
 from mcep.algos.sac import SACConfig
 from mcep.collect.policies import EVAL_SEED_BASE, episode_returns, save_policy, write_json
 from mcep.errors import UserError
+from mcep.io_util import atomic_write_bytes
 
 ROW_KEYS = (
     "observations",
@@ -147,10 +148,7 @@ class Buffer:
         directory.mkdir(parents=True, exist_ok=True)
         name = f"rows_{self.pending_start:09d}_{self.total:09d}.npz"
         arrays = {k.replace("/", "."): np.asarray(v) for k, v in self.pending.items()}
-        tmp = directory / f".{name}.tmp"
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, directory / name)
+        atomic_write_bytes(directory / name, lambda f: np.savez(f, **arrays))
         self.pending = {k: [] for k in ROW_KEYS}
         self.pending_start = self.total
 

@@ -21,8 +21,8 @@ Episodes end at a terminal or timeout flag; a trailing unfinished run counts as 
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, Literal
 
 import h5py
@@ -30,6 +30,7 @@ import numpy as np
 
 from mcep.data.dataset import Dataset
 from mcep.errors import UserError
+from mcep.io_util import atomic_write
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
 ACTION_TOLERANCE = 1e-4
@@ -352,11 +353,8 @@ def write_d4rl(
     path = os.fspath(path)
     if validate:
         validate_d4rl_arrays(path, arrays)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
-    os.close(fd)
-    try:
+
+    def fill(tmp: Path) -> None:
         with h5py.File(tmp, "w") as f:
             for key, value in arrays.items():
                 f.create_dataset(key, data=np.asarray(value), compression=compression)
@@ -367,13 +365,6 @@ def write_d4rl(
                 meta = f.require_group("metadata")
                 for key, value in metadata.items():
                     _write_meta(meta, key, value)
-        # mkstemp makes 0o600 files; give the dataset the permissions open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+
+    atomic_write(path, fill)
     return path

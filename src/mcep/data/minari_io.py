@@ -16,8 +16,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -36,6 +34,7 @@ from mcep.data.d4rl import (
 )
 from mcep.data.dataset import Dataset
 from mcep.errors import UserError
+from mcep.io_util import atomic_write_dir
 
 MAIN_FILE = "main_data.hdf5"
 METADATA_FILE = "metadata.json"
@@ -383,8 +382,7 @@ def write_minari(
     for key in _BULKY_KEYS + ("data_format", "jpeg_encoding"):
         meta.pop(key, None)
 
-    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
-    try:
+    def fill(tmp: Path) -> None:
         storage = MinariStorage.new(
             tmp / "data",
             observation_space=obs_space,
@@ -409,14 +407,6 @@ def write_minari(
                 )
             )
         storage.update_episodes(buffers)
-        if target.exists():  # overwrite: move the old one aside, then swap
-            trash = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old."))
-            os.replace(target, trash / "old")
-            os.replace(tmp, target)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+
+    atomic_write_dir(target, fill)
     return str(target)
