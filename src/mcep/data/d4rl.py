@@ -271,22 +271,24 @@ def load_d4rl(path: str | os.PathLike, next_obs: Literal["shift", "key"] = "shif
         dones=term[idx].astype(np.float32),
         episode_returns=episode_returns_from_flags(rewards, term | tout),
         env_id=None if env_id is None else str(env_id),
-        ref_min_score=_float_or_none(path, "ref_min_score", attrs.get("ref_min_score")),
-        ref_max_score=_float_or_none(path, "ref_max_score", attrs.get("ref_max_score")),
+        ref_min_score=optional_float(path, "ref_min_score", attrs.get("ref_min_score")),
+        ref_max_score=optional_float(path, "ref_max_score", attrs.get("ref_max_score")),
         source=path,
         metadata=metadata,
     )
 
 
-def _float_or_none(where: str, key: str, value: Any) -> float | None:
+def optional_float(where: str, key: str, value: Any) -> float | None:
+    """``value`` (a number or its text, as files store reference scores) as a finite float;
+    None stays None. Anything else is a :class:`UserError` naming ``where`` and ``key``."""
     if value is None:
         return None
     try:
         out = float(value)
     except (TypeError, ValueError):
-        raise UserError(f"{where}: attribute {key!r} is {value!r}; expected a number") from None
+        raise UserError(f"{where}: {key!r} is {value!r}; expected a number") from None
     if not np.isfinite(out):
-        raise UserError(f"{where}: attribute {key!r} is {out}; expected a finite number")
+        raise UserError(f"{where}: {key!r} is {out}; expected a finite number")
     return out
 
 

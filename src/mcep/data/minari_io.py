@@ -30,6 +30,7 @@ from mcep.data.d4rl import (
     check_numeric,
     one_line,
     open_hdf5,
+    optional_float,
     read_array,
 )
 from mcep.data.dataset import Dataset
@@ -113,18 +114,6 @@ def _env_id(meta: Mapping[str, Any]) -> str | None:
             return str(spec["id"])
     env_id = meta.get("env_id")
     return None if env_id is None else str(env_id)
-
-
-def _optional_float(where: str, key: str, value: Any) -> float | None:
-    if value is None:
-        return None
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise UserError(f"{where}: {key!r} is {value!r}; expected a number") from None
-    if not np.isfinite(out):
-        raise UserError(f"{where}: {key!r} is {out}; expected a finite number")
-    return out
 
 
 def _as_rows(where: str, key: str, arr: np.ndarray) -> np.ndarray:
@@ -222,8 +211,8 @@ def load_minari(id_or_dir: str | os.PathLike, root: str | os.PathLike | None = N
         dones=np.concatenate(done_parts).astype(np.float32),
         episode_returns=np.asarray(returns, dtype=np.float64),
         env_id=_env_id(meta),
-        ref_min_score=_optional_float(meta_path, "ref_min_score", meta.get("ref_min_score")),
-        ref_max_score=_optional_float(meta_path, "ref_max_score", meta.get("ref_max_score")),
+        ref_min_score=optional_float(meta_path, "ref_min_score", meta.get("ref_min_score")),
+        ref_max_score=optional_float(meta_path, "ref_max_score", meta.get("ref_max_score")),
         source=os.fspath(id_or_dir),
         metadata=metadata,
     )
