@@ -9,18 +9,25 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcep.choose import FQEConfig, episode_start_rows, fit_fqe, policy_values, rank_correlation
+from mcep.choose import FQEConfig, fit_fqe, policy_values, rank_correlation
+from mcep.data.dataset import Dataset
+from mcep.data.filters import episode_starts
 
 
-def test_episode_start_rows_finds_terminals_and_time_limit_cuts():
+def test_episode_starts_finds_terminals_and_time_limit_cuts():
     # Three episodes: rows 0-2 (terminal at 2), 3-4 (cut by a time limit: row 5 does not
-    # continue row 4), 5-6.
+    # continue row 4), 5-6. Choose values the policies from these rows.
     obs = np.arange(7, dtype=np.float32)[:, None]
     next_obs = obs + 1
     next_obs[4] = 99.0  # the time-limited episode's last next-observation is not row 5's
     dones = np.array([0, 0, 1, 0, 0, 0, 0], np.float32)
-    np.testing.assert_array_equal(episode_start_rows(obs, next_obs, dones), [0, 3, 5])
-    assert episode_start_rows(obs[:0], next_obs[:0], dones[:0]).size == 0
+
+    def dataset(rows):
+        zeros = np.zeros(len(obs[rows]), np.float32)
+        return Dataset(obs[rows], obs[rows], zeros, next_obs[rows], dones[rows], np.zeros(0))
+
+    np.testing.assert_array_equal(episode_starts(dataset(slice(None))), [0, 3, 5])
+    assert episode_starts(dataset(slice(0))).size == 0
 
 
 def test_rank_correlation_against_hand_values():

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from mcep.data import Dataset, load_d4rl, load_dataset, write_d4rl
+from mcep.data.episodes import flagged_episode_bounds
 from mcep.errors import UserError
 
 N = 10
@@ -18,6 +19,14 @@ TERMINALS = np.array([0, 0, 1, 0, 0, 0, 0, 1, 0, 0], dtype=bool)
 TIMEOUTS = np.array([0, 0, 0, 0, 0, 1, 0, 1, 0, 0], dtype=bool)
 KEPT = [0, 1, 2, 3, 4, 6, 7, 8]  # row 5 (timeout) and row 9 (last) dropped
 RETURNS = [1 + 2 + 3, 4 + 5 + 6, 7 + 8, 9 + 10]
+
+
+def test_flagged_episodes_end_at_terminals_and_timeouts_and_keep_a_trailing_run():
+    starts, stops = flagged_episode_bounds(TERMINALS | TIMEOUTS)
+    assert (starts.tolist(), stops.tolist()) == ([0, 3, 6, 8], [3, 6, 8, 10])
+    starts, stops = flagged_episode_bounds(TERMINALS[:8])
+    assert (starts.tolist(), stops.tolist()) == ([0, 3], [3, 8])
+    assert all(b.size == 0 for b in flagged_episode_bounds(np.zeros(0, bool)))
 
 
 def rows(dtype=np.float32, column=False, timeouts=True, next_obs=False) -> dict:

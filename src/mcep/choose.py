@@ -79,20 +79,6 @@ class FQEState(NamedTuple):
     opt: Any
 
 
-def episode_start_rows(
-    observations: np.ndarray, next_observations: np.ndarray, dones
-) -> np.ndarray:
-    """Rows that begin an episode: row 0 and every row whose observation is not the previous
-    row's next observation, or that follows a terminal (the D4RL layout stores episodes one
-    after another, so a time-limit cut shows as such a break)."""
-    n = observations.shape[0]
-    if n == 0:
-        return np.zeros(0, np.int64)
-    same = np.all(observations[1:] == next_observations[:-1], axis=1)
-    cont = same & (np.asarray(dones[:-1]) == 0)
-    return np.concatenate([[0], 1 + np.flatnonzero(~cont)]).astype(np.int64)
-
-
 def make_fqe(act, obs_dim: int, act_dim: int, cfg: FQEConfig, discount: float):
     """(init(key) -> FQEState, update(state, policy, batch, key) -> (state, loss),
     value(state, policy, obs, key) -> Q(obs, pi(obs))) for policy-evaluation critics.
@@ -319,6 +305,7 @@ def choose(args: ChooseConfig) -> dict:
     import jax
 
     from mcep.data import load_dataset
+    from mcep.data.filters import episode_starts
     from mcep.evaluate import load_latest
     from mcep.report import mean_stderr
     from mcep.train import make_q_probe_fn
@@ -351,7 +338,7 @@ def choose(args: ChooseConfig) -> dict:
         next_obs,
         dataset.dones.astype(np.float32),
     )
-    starts = episode_start_rows(dataset.observations, dataset.next_observations, dataset.dones)
+    starts = episode_starts(dataset)
 
     slots = agent.slots
     n_seeds, n_slots = len(cfg.seed_list), len(slots)

@@ -39,6 +39,7 @@ from mcep.collect.policies import (
     random_reference,
     write_json,
 )
+from mcep.data.episodes import flagged_episode_bounds
 from mcep.errors import UserError
 
 ENVS = {
@@ -204,12 +205,8 @@ def cut_at_last_episode(rows: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 def episodes_of(rows: dict[str, np.ndarray]) -> list[tuple[int, int]]:
     """(start, end) of every episode; a trailing unfinished run counts as one."""
-    ends = np.flatnonzero(rows["terminals"] | rows["timeouts"]) + 1
-    n = rows["observations"].shape[0]
-    bounds = [0, *ends.tolist()]
-    if bounds[-1] != n:
-        bounds.append(n)
-    return list(zip(bounds[:-1], bounds[1:], strict=True))
+    starts, stops = flagged_episode_bounds(rows["terminals"] | rows["timeouts"])
+    return list(zip(starts.tolist(), stops.tolist(), strict=True))
 
 
 # ---------------------------------------------------------------- datasets

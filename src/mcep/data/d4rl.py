@@ -29,6 +29,7 @@ import h5py
 import numpy as np
 
 from mcep.data.dataset import Dataset
+from mcep.data.episodes import flagged_episode_bounds
 from mcep.errors import UserError
 from mcep.io_util import atomic_write
 
@@ -97,15 +98,9 @@ def as_matrix(where: str, key: str, arr: np.ndarray) -> np.ndarray:
 
 def episode_returns_from_flags(rewards: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Undiscounted return of each episode; ``ends[i]`` marks the last row of an episode."""
-    n = rewards.shape[0]
-    if n == 0:
-        return np.zeros(0, dtype=np.float64)
-    last = np.flatnonzero(ends)
-    if last.size == 0 or last[-1] != n - 1:
-        last = np.append(last, n - 1)  # trailing unfinished run
+    starts, stops = flagged_episode_bounds(ends)
     csum = np.concatenate([[0.0], np.cumsum(rewards.astype(np.float64))])
-    starts = np.concatenate([[0], last[:-1] + 1])
-    return csum[last + 1] - csum[starts]
+    return csum[stops] - csum[starts]
 
 
 # ------------------------------------------------------------------ HDF5 plumbing

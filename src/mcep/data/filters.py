@@ -1,9 +1,7 @@
 """Dataset filters: subsets of a :class:`Dataset`, returned as new Datasets.
 
-The transition view carries no episode ids, so episodes are recovered from the transitions
-themselves, with the rule IQL's official dataset code uses: a row ends its episode when it is
-terminal, when the next row does not start from this row's next observation (an episode
-boundary, or a timed-out row the D4RL view dropped), or when it is the last row.
+The transition view carries no episode ids; episodes are recovered from the transitions by
+:func:`mcep.data.episodes.transition_episode_ends`.
 """
 
 from __future__ import annotations
@@ -14,25 +12,21 @@ import math
 import numpy as np
 
 from mcep.data.dataset import Dataset
+from mcep.data.episodes import transition_episode_ends
 from mcep.errors import UserError
-
-CONTINUITY_TOLERANCE = 1e-6  # max |obs[i+1] - next_obs[i]| (L2) within an episode
 
 
 def episode_ends(dataset: Dataset) -> np.ndarray:
     """(N,) bool: True where a row is the last transition of its episode."""
-    n = len(dataset)
-    ends = dataset.dones.astype(bool)
-    if n > 1:
-        jump = np.linalg.norm(
-            dataset.observations[1:].astype(np.float64)
-            - dataset.next_observations[:-1].astype(np.float64),
-            axis=1,
-        )
-        ends[:-1] |= jump > CONTINUITY_TOLERANCE
-    if n:
-        ends[-1] = True
-    return ends
+    return transition_episode_ends(dataset.observations, dataset.next_observations, dataset.dones)
+
+
+def episode_starts(dataset: Dataset) -> np.ndarray:
+    """Rows that begin an episode, in order (row 0 first, none for an empty dataset)."""
+    ends = episode_ends(dataset)
+    if not len(ends):
+        return np.zeros(0, np.int64)
+    return np.concatenate([[0], 1 + np.flatnonzero(ends[:-1])]).astype(np.int64)
 
 
 def episode_index(dataset: Dataset) -> np.ndarray:
