@@ -15,6 +15,15 @@ def synthetic_arrays(n: int = 512, obs_dim: int = 3, act_dim: int = 2, seed: int
     return obs, act, rew, nxt, done
 
 
+def bind(algo, spec):
+    """``algo`` with its networks built for ``spec`` (its init, traced only): an algorithm acts
+    only after its own init, also on parameters that another instance's init made."""
+    import jax
+
+    jax.eval_shape(lambda key: algo.init(key, spec), jax.random.PRNGKey(0))
+    return algo
+
+
 def mlp_forward(layers: dict, x: np.ndarray, activation=lambda h: np.maximum(h, 0.0)):
     """Forward of mcep.nets.MLP params {'Dense_0': {kernel, bias}, ...} in float64 numpy."""
     names = sorted(layers, key=lambda k: int(k.split("_")[1]))

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import mlp_forward, synthetic_arrays
+from helpers import bind, mlp_forward, synthetic_arrays
 
 from mcep.algos.base import Batch, Spec
 from mcep.algos.dql import (
@@ -239,7 +239,7 @@ def test_action_selection(algo_state, selection):
     from dataclasses import replace
 
     _, state = algo_state
-    algo = make_dql(replace(CFG, eval_selection=selection, eval_candidates=7))
+    algo = bind(make_dql(replace(CFG, eval_selection=selection, eval_candidates=7)), SPEC)
     params = algo.deploy_params(state, state.actor)
     obs = tiny_batch(3).observations
     key = jax.random.PRNGKey(11)

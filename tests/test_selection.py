@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import mlp_forward, synthetic_arrays
+from helpers import bind, mlp_forward, synthetic_arrays
 
 from mcep.algos.awac import AWACConfig, make_awac
 from mcep.algos.base import Spec
@@ -180,7 +180,8 @@ def test_q_value_is_the_min_over_the_ensemble_of_the_chosen_critic(states, name)
 
 @pytest.mark.parametrize("method", ["argmax", "softmax"])
 def test_selection_reproduces_dqls_own_deployment_and_none_is_act(states, method):
-    dql = make_dql(DQLConfig(hidden=(8,), t_dim=4, eval_selection=method, eval_candidates=6))
+    cfg = DQLConfig(hidden=(8,), t_dim=4, eval_selection=method, eval_candidates=6)
+    dql = bind(make_dql(cfg), SPEC)
     state = states["dql"][1]
     params, obs, key = dql.deploy_params(state, state.actor), observations(4), jax.random.PRNGKey(8)
     own = dql.act(params, obs, key)

@@ -60,14 +60,13 @@ def test_actor_loss_matches_hand_computation(algo_state):
 def test_lambda_is_not_differentiated(algo_state):
     _, algo, state = algo_state
     batch = tiny_batch(1)
-    from mcep.algos.td3bc import first_critic
-    from mcep.nets import Critic
+    from mcep.nets import Critic, ensemble_member
 
     q1 = Critic((4, 4))
 
     def fixed_lambda_loss(actor):
         pi = algo.act(actor, batch.observations)
-        q = q1.apply(first_critic(state.critic), batch.observations, pi)
+        q = q1.apply(ensemble_member(state.critic, 0), batch.observations, pi)
         lam = 2.5 / jax.lax.stop_gradient(jnp.abs(q).mean())
         return -lam * q.mean() + jnp.mean((pi - batch.actions) ** 2)
 

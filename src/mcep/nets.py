@@ -7,10 +7,13 @@ algorithm states, so updates stay pure functions.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+Params = Any  # a Flax variables dict: {"params": ...}
 
 
 # Every layer, outputs included, starts orthogonal with gain sqrt(2) and zero bias, as in the
@@ -87,6 +90,12 @@ class Critic(nn.Module):
         return MLP((*self.hidden, 1), activation=self.activation)(x)[..., 0]
 
 
+# The vmapped critics' scope names: what Flax names them automatically, fixed here because
+# checkpoints store parameters under them and Q1 alone is read out of them (ensemble_member).
+CRITICS = "VmapCritic_0"
+MISH_CRITICS = "VmapMishCritic_0"
+
+
 class CriticEnsemble(nn.Module):
     """``num`` independent critics evaluated together; output shape (num, ...batch)."""
 
@@ -104,7 +113,14 @@ class CriticEnsemble(nn.Module):
             out_axes=0,
             axis_size=self.num,
         )
-        return ensemble(self.hidden, self.activation)(obs, action)
+        return ensemble(self.hidden, self.activation, name=CRITICS)(obs, action)
+
+
+def ensemble_member(ensemble_params: Params, i: int) -> Params:
+    """Critic ``i``'s parameters out of a :class:`CriticEnsemble`'s, for a :class:`Critic` of
+    the same ``hidden`` and activation (applying it costs one critic, not the whole ensemble)."""
+    members = ensemble_params["params"][CRITICS]
+    return {"params": jax.tree.map(lambda x: x[i], members)}
 
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
@@ -252,4 +268,4 @@ class MishCriticEnsemble(nn.Module):
             out_axes=0,
             axis_size=self.num,
         )
-        return ensemble(self.hidden)(obs, action)
+        return ensemble(self.hidden, name=MISH_CRITICS)(obs, action)

@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mcep.algos.actors import deterministic_actor
 from mcep.algos.base import Algorithm, Batch, Params, Spec, every_step, gradient_step
-from mcep.nets import DeterministicActor
 
 
 @dataclass(frozen=True)
@@ -50,21 +50,15 @@ def make_bc(cfg: BCConfig, name: str = "bc") -> Algorithm:
     """BC as an :class:`Algorithm`; ``name`` is "bc" or "bc-10" (the same learner)."""
     actor_opt = optax.adam(cfg.actor_lr)
 
-    # The act dimension is fixed by init; actor modules are rebuilt from the parameter shapes.
-    def _actor(params: Params) -> DeterministicActor:
-        act_dim = params["params"]["MLP_0"][f"Dense_{len(cfg.hidden)}"]["bias"].shape[-1]
-        return DeterministicActor(act_dim, cfg.hidden)
-
-    def init_actor(key: jax.Array, spec: Spec) -> Params:
-        actor = DeterministicActor(spec.act_dim, cfg.hidden, spec.max_action)
-        return actor.init(key, jnp.zeros((1, spec.obs_dim)))
+    actor = deterministic_actor(cfg.hidden)
+    init_actor = actor.init
 
     def init(key: jax.Array, spec: Spec) -> BCState:
-        actor = init_actor(key, spec)
-        return BCState(actor=actor, actor_opt=actor_opt.init(actor))
+        params = init_actor(key, spec)
+        return BCState(actor=params, actor_opt=actor_opt.init(params))
 
     def act(actor_params: Params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
-        return _actor(actor_params).apply(actor_params, obs)
+        return actor.apply(actor_params, obs)
 
     def policy_loss(actor_params, state: BCState, batch: Batch, key, strength):
         # No constraint knob: ``strength`` is ignored.

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mcep.algos.actors import SpecBound
 from mcep.algos.base import (
     Algorithm,
     Batch,
@@ -280,13 +281,16 @@ def make_dql(cfg: DQLConfig, eta_target: float = 1.0) -> Algorithm:
     def eps_fn(params, x, t, obs):
         return noise_net.apply(params, x, t, obs)
 
+    # The chain's noise has the action's size, which only init learns.
+    act_dim = SpecBound(lambda spec: spec.act_dim)
+
     def sample(actor_params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
-        act_dim = actor_params["params"]["final"]["bias"].shape[-1]
         # All of the chain's Gaussian noise in one draw: every PRNG call costs compile time.
-        noise = jax.random.normal(key, (cfg.timesteps + 1, obs.shape[0], act_dim))
+        noise = jax.random.normal(key, (cfg.timesteps + 1, obs.shape[0], act_dim.value))
         return reverse_sample(eps_fn, actor_params, sched, obs, noise)
 
     def init_actor(key: jax.Array, spec: Spec) -> Params:
+        act_dim.bind(spec)
         return noise_net.init(
             key,
             jnp.zeros((1, spec.act_dim)),

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mcep.algos.actors import BoundActor
 from mcep.algos.base import (
     Algorithm,
     Batch,
@@ -197,15 +198,8 @@ def make_awr_algorithm(
     critic_net = CriticEnsemble(hidden, num=2)
     value_net = ValueNet(hidden, layer_norm=value_layer_norm)
 
-    # The act dimension is fixed by init; actor modules are rebuilt from the parameter shapes.
-    def _actor(params: Params) -> GaussianActor:
-        return GaussianActor(params["params"]["log_std"].shape[-1], hidden)
-
-    def dist(actor_params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return _actor(actor_params).apply(actor_params, obs)
-
-    def init_actor(key: jax.Array, spec: Spec) -> Params:
-        return GaussianActor(spec.act_dim, hidden).init(key, jnp.zeros((1, spec.obs_dim)))
+    actor = BoundActor(lambda spec: GaussianActor(spec.act_dim, hidden))
+    dist, init_actor = actor.apply, actor.init
 
     def init(key: jax.Array, spec: Spec) -> IQLState:
         k_actor, k_critic, k_value = jax.random.split(key, 3)

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mcep.algos.actors import deterministic_actor
 from mcep.algos.base import (
     Algorithm,
     Batch,
@@ -23,7 +24,7 @@ from mcep.algos.base import (
     init_actor_critic,
     soft_update,
 )
-from mcep.nets import Critic, CriticEnsemble, DeterministicActor
+from mcep.nets import Critic, CriticEnsemble, ensemble_member
 
 
 @dataclass(frozen=True)
@@ -62,35 +63,20 @@ class TD3BCState(NamedTuple):
     actor_opt: optax.OptState
 
 
-def first_critic(critic_params: Params) -> Params:
-    """Q1's parameters out of a CriticEnsemble's stacked parameters."""
-    inner = critic_params["params"]["VmapCritic_0"]
-    return {"params": jax.tree.map(lambda x: x[0], inner)}
-
-
 def make_td3bc(cfg: TD3BCConfig, alpha_target: float = 2.5) -> Algorithm:
     actor_opt = optax.adam(cfg.actor_lr)
     critic_opt = optax.adam(cfg.critic_lr)
     critic_net = CriticEnsemble(cfg.hidden, num=2)
-    q1_net = Critic(cfg.hidden)
-
-    def actor_net(spec: Spec) -> DeterministicActor:
-        return DeterministicActor(spec.act_dim, cfg.hidden, spec.max_action)
-
-    # The act dimension is fixed by init; actor modules are rebuilt from the parameter shapes.
-    def _actor(params: Params) -> DeterministicActor:
-        act_dim = params["params"]["MLP_0"][f"Dense_{len(cfg.hidden)}"]["bias"].shape[-1]
-        return DeterministicActor(act_dim, cfg.hidden)
-
-    def init_actor(key: jax.Array, spec: Spec) -> Params:
-        return actor_net(spec).init(key, jnp.zeros((1, spec.obs_dim)))
+    q1_net = Critic(cfg.hidden)  # Q1 alone, on ensemble_member(critic, 0)
+    actor = deterministic_actor(cfg.hidden)
+    init_actor = actor.init
 
     def init(key: jax.Array, spec: Spec) -> TD3BCState:
         fields = init_actor_critic(key, spec, init_actor, critic_net, actor_opt, critic_opt)
         return TD3BCState(**fields, actor_target=fields["actor"])
 
     def act(actor_params: Params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
-        return _actor(actor_params).apply(actor_params, obs)
+        return actor.apply(actor_params, obs)
 
     def critic_loss(critic_params, state: TD3BCState, batch: Batch, key):
         noise = jnp.clip(
@@ -108,7 +94,7 @@ def make_td3bc(cfg: TD3BCConfig, alpha_target: float = 2.5) -> Algorithm:
 
     def policy_loss(actor_params, state: TD3BCState, batch: Batch, key, strength):
         pi = act(actor_params, batch.observations)
-        q1_params = first_critic(state.critic)
+        q1_params = ensemble_member(state.critic, 0)
         q_pi = q1_net.apply(q1_params, batch.observations, pi)
         if cfg.q_normalizer == "policy":
             scale = jnp.abs(q_pi).mean()

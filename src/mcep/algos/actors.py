@@ -1,0 +1,67 @@
+"""Networks bound to the data's dimensions when an algorithm is initialised, and the actors that
+several algorithms share.
+
+An algorithm is built (``make_*``) before its data is known, yet ``act(params, obs, key)`` gets
+no :class:`~mcep.algos.base.Spec`. So the module (or whatever else depends on the spec) is built
+by the algorithm's ``init`` and kept: every later apply uses that one module, under ``vmap`` as
+well (the module is static; only the parameters are traced).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Generic, TypeVar
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mcep.algos.base import Params, Spec
+from mcep.nets import DeterministicActor
+
+T = TypeVar("T")
+
+
+class SpecBound(Generic[T]):
+    """``build(spec)``, made by :meth:`bind` at ``init`` and read back by :attr:`value`."""
+
+    def __init__(self, build: Callable[[Spec], T]):
+        self._build = build
+        self._value: T | None = None
+        self._spec: Spec | None = None
+
+    def bind(self, spec: Spec) -> T:
+        value = self._build(spec)
+        if self._value is None:
+            self._value, self._spec = value, spec
+        elif value != self._value:
+            # Functions traced (and jitted) with the first value would silently keep it.
+            raise ValueError(
+                f"this algorithm was initialised for {self._spec} and cannot also serve {spec}; "
+                "build another one"
+            )
+        return self._value
+
+    @property
+    def value(self) -> T:
+        if self._value is None:
+            raise RuntimeError("the algorithm's networks are used before its init or init_actor")
+        return self._value
+
+
+class BoundActor:
+    """An actor network ``build(spec)`` of observations, built by the first :meth:`init`."""
+
+    def __init__(self, build: Callable[[Spec], nn.Module]):
+        self._net = SpecBound(build)
+
+    def init(self, key: jax.Array, spec: Spec) -> Params:
+        return self._net.bind(spec).init(key, jnp.zeros((1, spec.obs_dim)))
+
+    def apply(self, params: Params, obs: jax.Array):
+        return self._net.value.apply(params, obs)
+
+
+def deterministic_actor(hidden: Sequence[int]) -> BoundActor:
+    """a = max_action * tanh(MLP(s)): TD3+BC's actor, and BC's."""
+    return BoundActor(lambda spec: DeterministicActor(spec.act_dim, hidden, spec.max_action))
