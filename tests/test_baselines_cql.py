@@ -16,11 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import mlp_forward
+from helpers import bind, mlp_forward
 
+from mcep.algos.awac import advantage_weights
 from mcep.algos.base import Batch, Spec
 from mcep.algos.cql import CQLConfig, conservative_gap, make_cql
-from mcep.algos.crr import CRRConfig, crr_weights, make_crr
+from mcep.algos.crr import CRRConfig, make_crr
 
 SPEC = Spec(obs_dim=4, act_dim=1)  # InvertedPendulum-v5
 CQL_CFG = CQLConfig(hidden=(32, 32), critic_lr=1e-3, actor_lr=1e-3)  # the CQL run's config
@@ -113,7 +114,7 @@ def cql_state():
 
 def test_cql_update_matches_hand_computation(cql_state):
     cfg, weight, state = CQL_CFG, 5.0, cql_state
-    algo = make_cql(cfg, min_q_weight=weight)
+    algo = bind(make_cql(cfg, min_q_weight=weight), SPEC)
     batch = tiny_batch()
     key = jax.random.PRNGKey(11)
     s1, m = jax.jit(algo.update)(state, batch, key, jnp.int32(0))
@@ -203,15 +204,18 @@ def test_crr_strength_flags_and_defaults():
 
 
 def test_crr_weights_and_their_clip():
+    # CRR eq. 3 with f = exp is AWAC's weight, at CRR's clip of 20.
     adv = jnp.array([-2.0, 0.0, 1.0, 3.5, 50.0])
     np.testing.assert_allclose(
-        crr_weights(adv, 1.0, 20.0), [np.exp(-2.0), 1.0, np.e, 20.0, 20.0], rtol=1e-6
+        advantage_weights(adv, 1.0, 20.0), [np.exp(-2.0), 1.0, np.e, 20.0, 20.0], rtol=1e-6
     )
     np.testing.assert_allclose(
-        crr_weights(adv, 2.0, 20.0), [np.exp(-1.0), 1.0, np.exp(0.5), np.exp(1.75), 20.0], rtol=1e-6
+        advantage_weights(adv, 2.0, 20.0),
+        [np.exp(-1.0), 1.0, np.exp(0.5), np.exp(1.75), 20.0],
+        rtol=1e-6,
     )
     # Weights are constants for the policy gradient.
-    assert float(jax.grad(lambda x: crr_weights(x, 1.0, 20.0).sum())(adv).sum()) == 0.0
+    assert float(jax.grad(lambda x: advantage_weights(x, 1.0, 20.0).sum())(adv).sum()) == 0.0
 
 
 @pytest.mark.parametrize("beta", [1.0, 0.02])  # 0.02: every weight is ~0 or clipped at 20
@@ -219,7 +223,7 @@ def test_crr_policy_loss_matches_hand_computation(cql_state, beta):
     from mcep.algos.crr import CRRState
 
     cfg = CRRConfig(hidden=CQL_CFG.hidden)
-    algo = make_crr(cfg)
+    algo = bind(make_crr(cfg), SPEC)
     # CRR's actor and critics are the same networks as CQL's: borrow initialised ones.
     state = CRRState(cql_state.critic, cql_state.critic_target, (), cql_state.actor, ())
     batch = tiny_batch(1)

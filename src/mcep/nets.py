@@ -170,6 +170,16 @@ def tanh_gaussian_sample(
     return action, jnp.sum(normal - log_det, axis=-1)
 
 
+def tanh_gaussian_samples(
+    mean: jax.Array, log_std: jax.Array, n: int, key: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """``n`` reparameterised samples per state: actions (n, B, A), log-probabilities (n, B)."""
+    shape = (n, *mean.shape)
+    return tanh_gaussian_sample(
+        jnp.broadcast_to(mean, shape), jnp.broadcast_to(log_std, shape), key
+    )
+
+
 # ---------------------------------------------------------------------------------------------
 # Diffusion-QL networks. The public Diffusion-QL code keeps PyTorch's default Linear init and
 # uses Mish everywhere, so these layers reproduce both.

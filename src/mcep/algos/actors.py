@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from mcep.algos.base import Params, Spec
-from mcep.nets import DeterministicActor
+from mcep.nets import DeterministicActor, TanhGaussianActor, tanh_gaussian_sample
 
 T = TypeVar("T")
 
@@ -65,3 +65,21 @@ class BoundActor:
 def deterministic_actor(hidden: Sequence[int]) -> BoundActor:
     """a = max_action * tanh(MLP(s)): TD3+BC's actor, and BC's."""
     return BoundActor(lambda spec: DeterministicActor(spec.act_dim, hidden, spec.max_action))
+
+
+class TanhGaussianPolicy(BoundActor):
+    """The tanh-Gaussian actor of AWAC, CRR and CQL; deployed as tanh(mean)."""
+
+    def __init__(self, hidden: Sequence[int]):
+        super().__init__(lambda spec: TanhGaussianActor(spec.act_dim, hidden))
+
+    def dist(self, params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The pre-tanh Gaussian: (mean, log_std)."""
+        return self.apply(params, obs)
+
+    def act(self, params: Params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
+        mean, _ = self.dist(params, obs)
+        return jnp.tanh(mean)
+
+    def sample(self, params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
+        return tanh_gaussian_sample(*self.dist(params, obs), key)[0]

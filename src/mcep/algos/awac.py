@@ -18,6 +18,7 @@ tanh(mean).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -25,9 +26,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mcep.algos.actors import TanhGaussianPolicy
 from mcep.algos.base import (
     Algorithm,
     Batch,
+    Metrics,
     Params,
     Spec,
     every_step,
@@ -35,12 +38,7 @@ from mcep.algos.base import (
     init_actor_critic,
     soft_update,
 )
-from mcep.nets import (
-    CriticEnsemble,
-    TanhGaussianActor,
-    tanh_gaussian_log_prob,
-    tanh_gaussian_sample,
-)
+from mcep.nets import CriticEnsemble, tanh_gaussian_log_prob, tanh_gaussian_sample
 
 
 @dataclass(frozen=True)
@@ -78,42 +76,36 @@ def advantage_weights(adv: jax.Array, lmbda: float | jax.Array, max_weight: floa
     return jax.lax.stop_gradient(jnp.minimum(jnp.exp(adv / lmbda), max_weight))
 
 
+def policy_sample_critic_loss(
+    critic_net: CriticEnsemble, policy: TanhGaussianPolicy, discount: float
+) -> Callable[..., tuple[jax.Array, Metrics]]:
+    """The twin-critic loss of AWAC and CRR: mean squared TD error averaged over both critics
+    (eq. 2), the target r + gamma (1 - d) min_i Q_target,i(s', a'), with a' one sample of the
+    current policy (``state.actor``) at s'. Returns ``loss(critic_params, state, batch, key)``.
+    """
+
+    def critic_loss(critic_params: Params, state, batch: Batch, key: jax.Array):
+        next_action = policy.sample(state.actor, batch.next_observations, key)
+        next_q = critic_net.apply(state.critic_target, batch.next_observations, next_action)
+        target = batch.rewards + discount * (1.0 - batch.dones) * next_q.min(axis=0)
+        q = critic_net.apply(critic_params, batch.observations, batch.actions)
+        loss = jnp.mean((q - jax.lax.stop_gradient(target)) ** 2)
+        return loss, {"critic_loss": loss, "q_mean": q[0].mean()}
+
+    return critic_loss
+
+
 def make_awac(cfg: AWACConfig, lambda_target: float = 1.0) -> Algorithm:
     actor_opt = optax.adam(cfg.actor_lr)
     critic_opt = optax.adam(cfg.critic_lr)
     critic_net = CriticEnsemble(cfg.hidden, num=2)
-
-    # The act dimension is fixed by init; actor modules are rebuilt from the parameter shapes.
-    def _actor(params: Params) -> TanhGaussianActor:
-        return TanhGaussianActor(params["params"]["Dense_0"]["bias"].shape[-1], cfg.hidden)
-
-    def dist(actor_params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return _actor(actor_params).apply(actor_params, obs)
-
-    def init_actor(key: jax.Array, spec: Spec) -> Params:
-        return TanhGaussianActor(spec.act_dim, cfg.hidden).init(key, jnp.zeros((1, spec.obs_dim)))
+    policy = TanhGaussianPolicy(cfg.hidden)
+    dist, init_actor = policy.dist, policy.init
+    critic_loss = policy_sample_critic_loss(critic_net, policy, cfg.discount)
 
     def init(key: jax.Array, spec: Spec) -> AWACState:
         fields = init_actor_critic(key, spec, init_actor, critic_net, actor_opt, critic_opt)
         return AWACState(**fields)
-
-    def act(actor_params: Params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
-        mean, _ = dist(actor_params, obs)
-        return jnp.tanh(mean)
-
-    def sample(actor_params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
-        mean, log_std = dist(actor_params, obs)
-        return tanh_gaussian_sample(mean, log_std, key)[0]
-
-    def critic_loss(critic_params, state: AWACState, batch: Batch, key):
-        mean, log_std = dist(state.actor, batch.next_observations)
-        next_action, _ = tanh_gaussian_sample(mean, log_std, key)
-        next_q = critic_net.apply(state.critic_target, batch.next_observations, next_action)
-        target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_q.min(axis=0)
-        q = critic_net.apply(critic_params, batch.observations, batch.actions)
-        # Mean squared TD error, averaged over both critics (eq. 2).
-        loss = jnp.mean((q - jax.lax.stop_gradient(target)) ** 2)
-        return loss, {"critic_loss": loss, "q_mean": q[0].mean()}
 
     def policy_loss(actor_params, state: AWACState, batch: Batch, key, strength):
         mean, log_std = dist(actor_params, batch.observations)
@@ -171,7 +163,7 @@ def make_awac(cfg: AWACConfig, lambda_target: float = 1.0) -> Algorithm:
         policy_update_due=every_step,
         target_actor=lambda state: state.actor,
         deploy_params=lambda state, actor: actor,
-        act=act,
+        act=policy.act,
         eval_policy_loss=eval_policy_loss,
         eval_init_from_target=True,
         uses_state_normalization=cfg.normalize_states,
@@ -179,6 +171,6 @@ def make_awac(cfg: AWACConfig, lambda_target: float = 1.0) -> Algorithm:
         # (the paper does not say which).
         critic_params=lambda state: state.critic,
         q_value=lambda critic, obs, actions: critic_net.apply(critic, obs, actions).min(axis=0),
-        sample=sample,
+        sample=policy.sample,
         config=cfg,
     )

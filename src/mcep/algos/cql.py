@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mcep.algos.actors import TanhGaussianPolicy
 from mcep.algos.base import (
     Algorithm,
     Batch,
@@ -52,9 +53,9 @@ from mcep.algos.base import (
 )
 from mcep.nets import (
     CriticEnsemble,
-    TanhGaussianActor,
     tanh_gaussian_log_prob,
     tanh_gaussian_sample,
+    tanh_gaussian_samples,
 )
 
 
@@ -130,16 +131,8 @@ def make_cql(cfg: CQLConfig, min_q_weight: float = 5.0) -> Algorithm:
     alpha_opt = optax.adam(cfg.actor_lr)
     alpha_prime_opt = optax.adam(cfg.critic_lr)
     critic_net = CriticEnsemble(cfg.hidden, num=2)
-
-    # The act dimension is fixed by init; actor modules are rebuilt from the parameter shapes.
-    def _actor(params: Params) -> TanhGaussianActor:
-        return TanhGaussianActor(params["params"]["Dense_0"]["bias"].shape[-1], cfg.hidden)
-
-    def dist(actor_params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return _actor(actor_params).apply(actor_params, obs)
-
-    def init_actor(key: jax.Array, spec: Spec) -> Params:
-        return TanhGaussianActor(spec.act_dim, cfg.hidden).init(key, jnp.zeros((1, spec.obs_dim)))
+    policy = TanhGaussianPolicy(cfg.hidden)
+    dist, init_actor = policy.dist, policy.init
 
     def init(key: jax.Array, spec: Spec) -> CQLState:
         fields = init_actor_critic(key, spec, init_actor, critic_net, actor_opt, critic_opt)
@@ -150,20 +143,6 @@ def make_cql(cfg: CQLConfig, min_q_weight: float = 5.0) -> Algorithm:
             alpha_opt=alpha_opt.init(zero),
             log_alpha_prime=zero,
             alpha_prime_opt=alpha_prime_opt.init(zero),
-        )
-
-    def act(actor_params: Params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
-        mean, _ = dist(actor_params, obs)
-        return jnp.tanh(mean)
-
-    def sample(actor_params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
-        return tanh_gaussian_sample(*dist(actor_params, obs), key)[0]
-
-    def repeated_samples(mean, log_std, n: int, key):
-        """n policy samples per state: actions (n, B, A) and log-probabilities (n, B)."""
-        shape = (n, *mean.shape)
-        return tanh_gaussian_sample(
-            jnp.broadcast_to(mean, shape), jnp.broadcast_to(log_std, shape), key
         )
 
     def critic_loss(critic_params, state: CQLState, batch: Batch, key, alpha_prime):
@@ -181,8 +160,8 @@ def make_cql(cfg: CQLConfig, min_q_weight: float = 5.0) -> Algorithm:
         # CQL(H) proposals, all scored at s: uniform, pi(.|s), pi(.|s').
         n, (b, a_dim) = cfg.num_samples, batch.actions.shape
         uniform = jax.random.uniform(k_rand, (n, b, a_dim), minval=-1.0, maxval=1.0)
-        curr, curr_logp = repeated_samples(*dist(state.actor, obs), n, k_curr)
-        next_pi, next_pi_logp = repeated_samples(mean_n, log_std_n, n, k_next_pi)
+        curr, curr_logp = tanh_gaussian_samples(*dist(state.actor, obs), n, k_curr)
+        next_pi, next_pi_logp = tanh_gaussian_samples(mean_n, log_std_n, n, k_next_pi)
         proposals = jnp.concatenate([uniform, curr, next_pi], axis=0)  # (3n, B, A)
         log_density = jnp.concatenate(
             [jnp.full((n, b), a_dim * jnp.log(0.5)), curr_logp, next_pi_logp], axis=0
@@ -290,13 +269,13 @@ def make_cql(cfg: CQLConfig, min_q_weight: float = 5.0) -> Algorithm:
         policy_update_due=every_step,
         target_actor=lambda state: state.actor,
         deploy_params=lambda state, actor: actor,
-        act=act,
+        act=policy.act,
         uses_state_normalization=cfg.normalize_states,
         # The official code trains on raw D4RL rewards.
         scales_rewards=False,
         critic_params=lambda state: state.critic,
         q_value=lambda critic, obs, actions: critic_net.apply(critic, obs, actions).min(axis=0),
-        sample=sample,
+        sample=policy.sample,
         supports_mcep=False,
         config=cfg,
     )

@@ -36,7 +36,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mcep.algos.awac import advantage_weights
+from mcep.algos.actors import TanhGaussianPolicy
+from mcep.algos.awac import advantage_weights, policy_sample_critic_loss
 from mcep.algos.base import (
     Algorithm,
     Batch,
@@ -47,12 +48,7 @@ from mcep.algos.base import (
     init_actor_critic,
     soft_update,
 )
-from mcep.nets import (
-    CriticEnsemble,
-    TanhGaussianActor,
-    tanh_gaussian_log_prob,
-    tanh_gaussian_sample,
-)
+from mcep.nets import CriticEnsemble, tanh_gaussian_log_prob, tanh_gaussian_samples
 
 
 @dataclass(frozen=True)
@@ -86,54 +82,25 @@ class CRRState(NamedTuple):
     actor_opt: optax.OptState
 
 
-def crr_weights(adv: jax.Array, beta: float | jax.Array, max_weight: float) -> jax.Array:
-    """w = min(exp(A / beta), max_weight), treated as a constant (CRR eq. 3, f = exp)."""
-    return advantage_weights(adv, beta, max_weight)
-
-
 def make_crr(cfg: CRRConfig, beta_target: float = 1.0) -> Algorithm:
     actor_opt = optax.adam(cfg.actor_lr)
     critic_opt = optax.adam(cfg.critic_lr)
     critic_net = CriticEnsemble(cfg.hidden, num=2)
-
-    # The act dimension is fixed by init; actor modules are rebuilt from the parameter shapes.
-    def _actor(params: Params) -> TanhGaussianActor:
-        return TanhGaussianActor(params["params"]["Dense_0"]["bias"].shape[-1], cfg.hidden)
-
-    def dist(actor_params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return _actor(actor_params).apply(actor_params, obs)
-
-    def init_actor(key: jax.Array, spec: Spec) -> Params:
-        return TanhGaussianActor(spec.act_dim, cfg.hidden).init(key, jnp.zeros((1, spec.obs_dim)))
+    policy = TanhGaussianPolicy(cfg.hidden)
+    dist, init_actor = policy.dist, policy.init
+    # AWAC's critic loss: the same TD target and error (see the module docstring).
+    critic_loss = policy_sample_critic_loss(critic_net, policy, cfg.discount)
 
     def init(key: jax.Array, spec: Spec) -> CRRState:
         fields = init_actor_critic(key, spec, init_actor, critic_net, actor_opt, critic_opt)
         return CRRState(**fields)
 
-    def act(actor_params: Params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
-        mean, _ = dist(actor_params, obs)
-        return jnp.tanh(mean)
-
-    def sample(actor_params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
-        return tanh_gaussian_sample(*dist(actor_params, obs), key)[0]
-
     def min_q(critic_params, obs, actions):
         return critic_net.apply(critic_params, obs, actions).min(axis=0)
 
-    def critic_loss(critic_params, state: CRRState, batch: Batch, key):
-        next_action = sample(state.actor, batch.next_observations, key)
-        next_q = min_q(state.critic_target, batch.next_observations, next_action)
-        target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_q
-        q = critic_net.apply(critic_params, batch.observations, batch.actions)
-        loss = jnp.mean((q - jax.lax.stop_gradient(target)) ** 2)
-        return loss, {"critic_loss": loss, "q_mean": q[0].mean()}
-
     def advantage(mean, log_std, critic_params, batch: Batch, key):
         """A(s, a_data) = Q(s, a_data) - mean of Q(s, a_j) over m samples a_j ~ pi(s)."""
-        shape = (cfg.num_samples, *mean.shape)
-        samples, _ = tanh_gaussian_sample(
-            jnp.broadcast_to(mean, shape), jnp.broadcast_to(log_std, shape), key
-        )
+        samples, _ = tanh_gaussian_samples(mean, log_std, cfg.num_samples, key)
         obs_rep = jnp.broadcast_to(batch.observations, (cfg.num_samples, *batch.observations.shape))
         value = min_q(critic_params, obs_rep, samples).mean(axis=0)
         return min_q(critic_params, batch.observations, batch.actions) - value
@@ -141,7 +108,7 @@ def make_crr(cfg: CRRConfig, beta_target: float = 1.0) -> Algorithm:
     def policy_loss(actor_params, state: CRRState, batch: Batch, key, strength):
         mean, log_std = dist(actor_params, batch.observations)
         adv = advantage(mean, log_std, state.critic, batch, key)
-        w = crr_weights(adv, strength, cfg.max_weight)
+        w = advantage_weights(adv, strength, cfg.max_weight)  # CRR eq. 3, f = exp
         loss = -(w * tanh_gaussian_log_prob(mean, log_std, batch.actions)).mean()
         return loss, {"actor_loss": loss, "weight_mean": w.mean()}
 
@@ -178,7 +145,7 @@ def make_crr(cfg: CRRConfig, beta_target: float = 1.0) -> Algorithm:
         policy_update_due=every_step,
         target_actor=lambda state: state.actor,
         deploy_params=lambda state, actor: actor,
-        act=act,
+        act=policy.act,
         uses_state_normalization=cfg.normalize_states,
         # Acme trains on raw rewards.
         scales_rewards=False,
@@ -186,6 +153,6 @@ def make_crr(cfg: CRRConfig, beta_target: float = 1.0) -> Algorithm:
         # the one the actors train against.
         critic_params=lambda state: state.critic,
         q_value=lambda critic, obs, actions: min_q(critic, obs, actions),
-        sample=sample,
+        sample=policy.sample,
         config=cfg,
     )
