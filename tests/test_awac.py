@@ -1,4 +1,5 @@
-"""AWAC and AWAC-MCEP: losses against hand computations, the plug-in identity, a short run."""
+"""AWAC and AWAC-MCEP: losses against hand computations and a short run (the plug-in identity:
+test_plugin_identity.py)."""
 
 from __future__ import annotations
 
@@ -224,7 +225,7 @@ def test_cli_flags_take_several_strengths():
 
 
 # ----------------------------------------------------------------------------------------------
-# the plug-in identity and a short run through the real loop
+# a short run through the real loop
 
 
 def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
@@ -236,9 +237,7 @@ def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
 
 
 @pytest.mark.slow
-def test_awac_mcep_trains_evaluates_and_leaves_awac_bitwise_unchanged(
-    hopper_random, tmp_path, capsys
-):
+def test_awac_mcep_trains_and_evaluates(hopper_random, tmp_path, capsys):
     from mcep.cli import main
     from mcep.train import TrainConfig, load_run_config, train
 
@@ -253,18 +252,13 @@ def test_awac_mcep_trains_evaluates_and_leaves_awac_bitwise_unchanged(
         progress=False,
         awac=AWACConfig(hidden=(32, 32)),  # the shapes test_train gives TD3BC
     )
-    plain = train(TrainConfig(algo="awac", out=str(tmp_path / "awac"), **common))
     cfg = TrainConfig(
         algo="awac-mcep", out=str(tmp_path / "mcep"), lambda_eval=(0.3, 0.6), **common
     )
     mcep = train(cfg)
     assert load_run_config(mcep) == cfg
 
-    a, b = checkpoint_arrays(plain), checkpoint_arrays(mcep)
-    base = [k for k in a if ".base" in k]
-    assert base and all(k in b for k in base)
-    for k in base:  # the evaluation policies never touched the critic or the target policy
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    b = checkpoint_arrays(mcep)
     evals = [k for k in b if ".eval_actors" in k and "Dense" in k]
     assert evals and not np.array_equal(b[evals[0]][:, 0], b[evals[0]][:, 1])
 

@@ -1,10 +1,10 @@
-"""CQL and CRR: losses against hand computations, what each learns on tiny synthetic data,
-the MCEP plug-in identity for CRR, and CQL's refusal of MCEP.
+"""CQL and CRR: losses against hand computations, what each learns on tiny synthetic data, and
+CQL's refusal of MCEP (CRR's plug-in identity: test_plugin_identity.py).
 
 The learning checks run through the real loop (``mcep.train.train``) on tiny D4RL files for
 InvertedPendulum-v5 (obs 4, act 1), so each also serves as the end-to-end run. Compile time
 dominates, so the programs are few: one jitted CQL update, and one init and one training
-program each for cql, crr and crr-mcep. The hand computations use networks from the very
+program each for cql and crr-mcep. The hand computations use networks from the very
 init program the CQL run compiles (same config and shapes: the compilation cache shares it).
 """
 
@@ -314,16 +314,8 @@ def test_cql_pushes_down_out_of_distribution_actions(tmp_path):
     assert q(0.5) < q(-0.5) - 2.0 and q(0.9) < q(-0.5) - 2.0
 
 
-def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
-    from mcep import checkpoint as ckpt
-
-    _, path = ckpt.list_checkpoints(run_dir / "checkpoints")[-1]
-    with np.load(path) as z:
-        return {k: z[k] for k in z.files}
-
-
 @pytest.mark.slow
-def test_crr_moves_towards_the_best_action_and_mcep_leaves_crr_bitwise_unchanged(tmp_path):
+def test_crr_moves_towards_the_best_action(tmp_path):
     from mcep.evaluate import load_latest
     from mcep.train import TrainConfig, train
 
@@ -336,17 +328,10 @@ def test_crr_moves_towards_the_best_action_and_mcep_leaves_crr_bitwise_unchanged
     common = common_config(
         dataset, 1000, crr=CRRConfig(hidden=(32, 32), critic_lr=1e-3, actor_lr=1e-3)
     )
-    plain = train(TrainConfig(algo="crr", out=str(tmp_path / "crr"), **common))
     # Evaluation policies: a milder beta, and beta = 1e6, i.e. weights ~1: plain BC.
     mcep = train(
         TrainConfig(algo="crr-mcep", out=str(tmp_path / "mcep"), crr_beta_eval=(0.1, 1e6), **common)
     )
-
-    a, b = checkpoint_arrays(plain), checkpoint_arrays(mcep)
-    base = [k for k in a if ".base" in k]
-    assert base and all(k in b for k in base)
-    for k in base:  # the evaluation policies never touched the critic or the target policy
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
     rows = train_rows(mcep)
     for r in (r for r in rows if "policy" not in r):

@@ -1,5 +1,6 @@
 """BC, 10%-BC, IQL and EQL: losses against hand computations, the top-fraction filter, learning
-on tiny tasks, the MCEP plug-in identity, and a short run through the real loop."""
+on tiny tasks, determinism, and a short run through the real loop (the MCEP plug-in
+identity: test_plugin_identity.py)."""
 
 from __future__ import annotations
 
@@ -325,7 +326,7 @@ def test_strength_flags_and_defaults():
 
 
 # ----------------------------------------------------------------------------------------------
-# learning on tiny tasks, and the plug-in identity
+# learning on tiny tasks, and determinism
 
 N, STEPS = 512, 400
 BEST = np.array([0.5, -0.4], np.float32)  # the bandit's best action
@@ -412,17 +413,10 @@ def test_milder_beta_evaluation_policy_is_greedier(bandit_runs):
     assert gaps[2] < gaps[0] - 0.03
 
 
-def test_iql_mcep_leaves_iql_bitwise_unchanged(bandit_runs):
+def test_same_seed_same_result(bandit_runs):
     data, runs = bandit_runs
-    agent, fn, plain, m_plain = runs["iql"]
-    _, _, mcep, m_mcep = runs["iql-mcep"]
-    for k in ("critic_loss", "value_loss", "actor_loss", "q_mean", "v_mean"):
-        np.testing.assert_array_equal(m_plain[k], m_mcep[k], err_msg=k)
-    for a, b in zip(jax.tree.leaves(plain.base), jax.tree.leaves(mcep.base), strict=True):
-        np.testing.assert_array_equal(a, b)
-    ev = jax.tree.leaves(mcep.eval_actors)
-    assert not all(np.array_equal(x[0], x[1]) for x in ev)
-    # Same seed, same result: a second run of the same program is identical.
+    agent, fn, plain, _ = runs["iql"]
+    # A second run of the same program is identical.
     again, _ = fn(agent.init(jax.random.PRNGKey(0), SPEC), data)
     for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(again), strict=True):
         np.testing.assert_array_equal(a, b)

@@ -1,5 +1,6 @@
 """DQL and DQL-MCEP: the diffusion model and losses against hand computations, the EMA
-schedule, Q-based action selection, the plug-in identity and a short run."""
+schedule, Q-based action selection and a short run (the plug-in identity:
+test_plugin_identity.py)."""
 
 from __future__ import annotations
 
@@ -277,7 +278,7 @@ def test_grad_norm_per_task():
 
 
 # ----------------------------------------------------------------------------------------------
-# the plug-in identity and a short run through the real loop
+# a short run through the real loop
 
 
 def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
@@ -289,9 +290,7 @@ def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
 
 
 @pytest.mark.slow
-def test_dql_mcep_trains_evaluates_and_leaves_dql_bitwise_unchanged(
-    hopper_random, tmp_path, capsys
-):
+def test_dql_mcep_trains_and_evaluates(hopper_random, tmp_path, capsys):
     from mcep.cli import main
     from mcep.train import TrainConfig, load_run_config, train
 
@@ -307,19 +306,14 @@ def test_dql_mcep_trains_evaluates_and_leaves_dql_bitwise_unchanged(
         # EMA from step 10 every 5 so that it moves within the run.
         dql=DQLConfig(hidden=HIDDEN, t_dim=T_DIM, ema_start=10, eval_candidates=5),
     )
-    plain = train(TrainConfig(algo="dql", out=str(tmp_path / "dql"), **common))
     cfg = TrainConfig(algo="dql-mcep", out=str(tmp_path / "mcep"), eta_eval=(2.5, 5.0), **common)
     mcep = train(cfg)
     assert load_run_config(mcep) == cfg
 
-    a, b = checkpoint_arrays(plain), checkpoint_arrays(mcep)
-    base = [k for k in a if ".base" in k]
-    assert base and all(k in b for k in base)
-    for k in base:  # the evaluation policies never touched the critic, actor or its EMA
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    ema = [k for k in base if ".actor_ema" in k]
+    b = checkpoint_arrays(mcep)
+    ema = [k for k in b if ".base" in k and ".actor_ema" in k]
     actor = [k.replace(".actor_ema", ".actor") for k in ema]
-    assert ema and not np.array_equal(a[ema[0]], a[actor[0]])
+    assert ema and not np.array_equal(b[ema[0]], b[actor[0]])
     evals = [k for k in b if ".eval_actors" in k and "final" in k]
     assert evals and not np.array_equal(b[evals[0]][:, 0], b[evals[0]][:, 1])
 

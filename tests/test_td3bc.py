@@ -1,4 +1,4 @@
-"""TD3BC losses against hand computations, and the MCEP plug-in identity."""
+"""TD3BC losses against hand computations, and independent seeds."""
 
 from __future__ import annotations
 
@@ -130,19 +130,6 @@ def run_chunks(agent, n_chunks=3, length=100, seeds=(0, 1)):
         states, m = f(states, keys, np.int32(c * length), np.int32((c + 1) * length), data)
         losses.append(np.asarray(m["critic_loss"]))  # per step, per seed
     return states, np.stack(losses)
-
-
-def test_mcep_plugin_leaves_base_bitwise_unchanged():
-    base = make_td3bc(TD3BCConfig(hidden=(32, 32)))
-    plain, losses_plain = run_chunks(with_mcep(base, ()))
-    mcep, losses_mcep = run_chunks(with_mcep(base, (5.0, 10.0, 20.0)))
-    np.testing.assert_array_equal(losses_plain, losses_mcep)
-    for a, b in zip(jax.tree.leaves(plain.base), jax.tree.leaves(mcep.base), strict=True):
-        np.testing.assert_array_equal(a, b)
-    # ... while the evaluation policies did learn, each differently.
-    ev = jax.tree.leaves(mcep.eval_actors)[0]
-    assert ev.shape[:2] == (2, 3)
-    assert not np.array_equal(ev[:, 0], ev[:, 1])
 
 
 def test_seeds_are_independent_of_each_other():
