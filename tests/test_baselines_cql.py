@@ -1,10 +1,10 @@
-"""CQL and CRR: losses against hand computations, what each learns on tiny synthetic data,
-the MCEP plug-in identity for CRR, and CQL's refusal of MCEP.
+"""CQL and CRR: losses against hand computations, what each learns on tiny synthetic data, and
+CQL's refusal of MCEP (CRR's plug-in identity: test_plugin_identity.py).
 
 The learning checks run through the real loop (``mcep.train.train``) on tiny D4RL files for
 InvertedPendulum-v5 (obs 4, act 1), so each also serves as the end-to-end run. Compile time
 dominates, so the programs are few: one jitted CQL update, and one init and one training
-program each for cql, crr and crr-mcep. The hand computations use networks from the very
+program each for cql and crr-mcep. The hand computations use networks from the very
 init program the CQL run compiles (same config and shapes: the compilation cache shares it).
 """
 
@@ -17,11 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import mlp_forward
+from helpers import bind, mlp_forward
 
+from mcep.algos.awac import advantage_weights
 from mcep.algos.base import Batch, Spec
 from mcep.algos.cql import CQLConfig, conservative_gap, make_cql
-from mcep.algos.crr import CRRConfig, CRRMCEPConfig, crr_weights, make_crr
+from mcep.algos.crr import CRRConfig, CRRMCEPConfig, make_crr
 from mcep.config import RunOptions, TrainConfig
 from mcep.mcep import StricterEvaluationWarning
 
@@ -116,7 +117,7 @@ def cql_state():
 
 def test_cql_update_matches_hand_computation(cql_state):
     cfg, weight, state = CQL_CFG, 5.0, cql_state
-    algo = make_cql(replace(cfg, min_q_weight=weight))
+    algo = bind(make_cql(replace(cfg, min_q_weight=weight)), SPEC)
     batch = tiny_batch()
     key = jax.random.PRNGKey(11)
     s1, m = jax.jit(algo.update)(state, batch, key, jnp.int32(0))
@@ -201,15 +202,18 @@ def test_crr_strength_flags_and_defaults():
 
 
 def test_crr_weights_and_their_clip():
+    # CRR eq. 3 with f = exp is AWAC's weight, at CRR's clip of 20.
     adv = jnp.array([-2.0, 0.0, 1.0, 3.5, 50.0])
     np.testing.assert_allclose(
-        crr_weights(adv, 1.0, 20.0), [np.exp(-2.0), 1.0, np.e, 20.0, 20.0], rtol=1e-6
+        advantage_weights(adv, 1.0, 20.0), [np.exp(-2.0), 1.0, np.e, 20.0, 20.0], rtol=1e-6
     )
     np.testing.assert_allclose(
-        crr_weights(adv, 2.0, 20.0), [np.exp(-1.0), 1.0, np.exp(0.5), np.exp(1.75), 20.0], rtol=1e-6
+        advantage_weights(adv, 2.0, 20.0),
+        [np.exp(-1.0), 1.0, np.exp(0.5), np.exp(1.75), 20.0],
+        rtol=1e-6,
     )
     # Weights are constants for the policy gradient.
-    assert float(jax.grad(lambda x: crr_weights(x, 1.0, 20.0).sum())(adv).sum()) == 0.0
+    assert float(jax.grad(lambda x: advantage_weights(x, 1.0, 20.0).sum())(adv).sum()) == 0.0
 
 
 @pytest.mark.parametrize("beta", [1.0, 0.02])  # 0.02: every weight is ~0 or clipped at 20
@@ -217,7 +221,7 @@ def test_crr_policy_loss_matches_hand_computation(cql_state, beta):
     from mcep.algos.crr import CRRState
 
     cfg = CRRConfig(hidden=CQL_CFG.hidden)
-    algo = make_crr(cfg)
+    algo = bind(make_crr(cfg), SPEC)
     # CRR's actor and critics are the same networks as CQL's: borrow initialised ones.
     state = CRRState(cql_state.critic, cql_state.critic_target, (), cql_state.actor, ())
     batch = tiny_batch(1)
@@ -305,16 +309,8 @@ def test_cql_pushes_down_out_of_distribution_actions(tmp_path):
     assert q(0.5) < q(-0.5) - 2.0 and q(0.9) < q(-0.5) - 2.0
 
 
-def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
-    from mcep import checkpoint as ckpt
-
-    _, path = ckpt.list_checkpoints(run_dir / "checkpoints")[-1]
-    with np.load(path) as z:
-        return {k: z[k] for k in z.files}
-
-
 @pytest.mark.slow
-def test_crr_moves_towards_the_best_action_and_mcep_leaves_crr_bitwise_unchanged(tmp_path):
+def test_crr_moves_towards_the_best_action(tmp_path):
     from mcep.rundir import load_latest
     from mcep.train import train
 
@@ -326,21 +322,12 @@ def test_crr_moves_towards_the_best_action_and_mcep_leaves_crr_bitwise_unchanged
     )
     common = common_config(dataset, 1000)
     crr = dict(hidden=(32, 32), critic_lr=1e-3, actor_lr=1e-3)
-    plain = train(
-        TrainConfig("crr", RunOptions(out=str(tmp_path / "crr"), **common), CRRConfig(**crr))
-    )
     # Evaluation policies: a milder beta, and beta = 1e6, i.e. weights ~1: plain BC.
     mcep_cfg = CRRMCEPConfig(**crr, beta_eval=(0.1, 1e6))
     with pytest.warns(StricterEvaluationWarning, match="beta 1e[+]06 constrains more"):
         mcep = train(
             TrainConfig("crr-mcep", RunOptions(out=str(tmp_path / "mcep"), **common), mcep_cfg)
         )
-
-    a, b = checkpoint_arrays(plain), checkpoint_arrays(mcep)
-    base = [k for k in a if ".base" in k]
-    assert base and all(k in b for k in base)
-    for k in base:  # the evaluation policies never touched the critic or the target policy
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
     rows = train_rows(mcep)
     for r in (r for r in rows if "policy" not in r):

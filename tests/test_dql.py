@@ -1,5 +1,6 @@
 """DQL and DQL-MCEP: the diffusion model and losses against hand computations, the EMA
-schedule, Q-based action selection, the plug-in identity and a short run."""
+schedule, Q-based action selection and a short run (the plug-in identity:
+test_plugin_identity.py)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import mlp_forward, synthetic_arrays
+from helpers import bind, mlp_forward, synthetic_arrays
 
 from mcep.algos.base import Batch, Spec
 from mcep.algos.dql import (
@@ -240,7 +241,7 @@ def test_action_selection(algo_state, selection):
     from dataclasses import replace
 
     _, state = algo_state
-    algo = make_dql(replace(CFG, eval_selection=selection, eval_candidates=7))
+    algo = bind(make_dql(replace(CFG, eval_selection=selection, eval_candidates=7)), SPEC)
     params = algo.deploy_params(state, state.actor)
     obs = tiny_batch(3).observations
     key = jax.random.PRNGKey(11)
@@ -279,7 +280,7 @@ def test_grad_norm_per_task():
 
 
 # ----------------------------------------------------------------------------------------------
-# the plug-in identity and a short run through the real loop
+# a short run through the real loop
 
 
 def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
@@ -291,9 +292,7 @@ def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
 
 
 @pytest.mark.slow
-def test_dql_mcep_trains_evaluates_and_leaves_dql_bitwise_unchanged(
-    hopper_random, tmp_path, capsys
-):
+def test_dql_mcep_trains_and_evaluates(hopper_random, tmp_path, capsys):
     from helpers import train_config
 
     from mcep.cli import main
@@ -315,21 +314,16 @@ def test_dql_mcep_trains_evaluates_and_leaves_dql_bitwise_unchanged(
         ema_start=10,
         eval_candidates=5,
     )
-    plain = train(train_config("dql", hopper_random, out=str(tmp_path / "dql"), **common))
     cfg = train_config(
         "dql-mcep", hopper_random, out=str(tmp_path / "mcep"), eta_eval=[2.5, 5.0], **common
     )
     mcep = train(cfg)
     assert load_run_config(mcep) == resolve(cfg, "Hopper-v5", act_dim=3)
 
-    a, b = checkpoint_arrays(plain), checkpoint_arrays(mcep)
-    base = [k for k in a if ".base" in k]
-    assert base and all(k in b for k in base)
-    for k in base:  # the evaluation policies never touched the critic, actor or its EMA
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    ema = [k for k in base if ".actor_ema" in k]
+    b = checkpoint_arrays(mcep)
+    ema = [k for k in b if ".base" in k and ".actor_ema" in k]
     actor = [k.replace(".actor_ema", ".actor") for k in ema]
-    assert ema and not np.array_equal(a[ema[0]], a[actor[0]])
+    assert ema and not np.array_equal(b[ema[0]], b[actor[0]])
     evals = [k for k in b if ".eval_actors" in k and "final" in k]
     assert evals and not np.array_equal(b[evals[0]][:, 0], b[evals[0]][:, 1])
 

@@ -39,6 +39,7 @@ from mcep.collect.policies import (
     random_reference,
     write_json,
 )
+from mcep.data.episodes import flagged_episode_bounds
 from mcep.errors import UserError
 
 ENVS = {
@@ -105,25 +106,6 @@ def ref_min_score(env_id: str, episodes: int = 100, policies: Path | None = None
         if info.get("ref_episodes") == episodes and info.get("ref_seed") == REF_SEED:
             return float(info["ref_min_score"])
     return random_reference(env_id, episodes)
-
-
-def write_random_reference(env_id: str, episodes: int = 100, policies: Path | None = None):
-    """Measure and cache the uniform-random reference return of ``env_id``."""
-    score = random_reference(env_id, episodes)
-    path = policy_stem(env_id, "random", policies).with_suffix(".json")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(
-        path,
-        {
-            "env_id": env_id,
-            "algorithm": "uniform-random",
-            "ref_min_score": score,
-            "ref_episodes": episodes,
-            "ref_seed": REF_SEED,
-            "note": "mean return of uniform-random actions; episode i reset with ref_seed + i",
-        },
-    )
-    return score
 
 
 def ref_max_score(env_id: str, episodes: int = 100, policies: Path | None = None):
@@ -223,12 +205,8 @@ def cut_at_last_episode(rows: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 def episodes_of(rows: dict[str, np.ndarray]) -> list[tuple[int, int]]:
     """(start, end) of every episode; a trailing unfinished run counts as one."""
-    ends = np.flatnonzero(rows["terminals"] | rows["timeouts"]) + 1
-    n = rows["observations"].shape[0]
-    bounds = [0, *ends.tolist()]
-    if bounds[-1] != n:
-        bounds.append(n)
-    return list(zip(bounds[:-1], bounds[1:], strict=True))
+    starts, stops = flagged_episode_bounds(rows["terminals"] | rows["timeouts"])
+    return list(zip(starts.tolist(), stops.tolist(), strict=True))
 
 
 # ---------------------------------------------------------------- datasets

@@ -21,15 +21,17 @@ Episodes end at a terminal or timeout flag; a trailing unfinished run counts as 
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, Literal
 
 import h5py
 import numpy as np
 
 from mcep.data.dataset import Dataset
+from mcep.data.episodes import flagged_episode_bounds
 from mcep.errors import UserError
+from mcep.io_util import atomic_write
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
 ACTION_TOLERANCE = 1e-4
@@ -96,15 +98,9 @@ def as_matrix(where: str, key: str, arr: np.ndarray) -> np.ndarray:
 
 def episode_returns_from_flags(rewards: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Undiscounted return of each episode; ``ends[i]`` marks the last row of an episode."""
-    n = rewards.shape[0]
-    if n == 0:
-        return np.zeros(0, dtype=np.float64)
-    last = np.flatnonzero(ends)
-    if last.size == 0 or last[-1] != n - 1:
-        last = np.append(last, n - 1)  # trailing unfinished run
+    starts, stops = flagged_episode_bounds(ends)
     csum = np.concatenate([[0.0], np.cumsum(rewards.astype(np.float64))])
-    starts = np.concatenate([[0], last[:-1] + 1])
-    return csum[last + 1] - csum[starts]
+    return csum[stops] - csum[starts]
 
 
 # ------------------------------------------------------------------ HDF5 plumbing
@@ -270,22 +266,24 @@ def load_d4rl(path: str | os.PathLike, next_obs: Literal["shift", "key"] = "shif
         dones=term[idx].astype(np.float32),
         episode_returns=episode_returns_from_flags(rewards, term | tout),
         env_id=None if env_id is None else str(env_id),
-        ref_min_score=_float_or_none(path, "ref_min_score", attrs.get("ref_min_score")),
-        ref_max_score=_float_or_none(path, "ref_max_score", attrs.get("ref_max_score")),
+        ref_min_score=optional_float(path, "ref_min_score", attrs.get("ref_min_score")),
+        ref_max_score=optional_float(path, "ref_max_score", attrs.get("ref_max_score")),
         source=path,
         metadata=metadata,
     )
 
 
-def _float_or_none(where: str, key: str, value: Any) -> float | None:
+def optional_float(where: str, key: str, value: Any) -> float | None:
+    """``value`` (a number or its text, as files store reference scores) as a finite float;
+    None stays None. Anything else is a :class:`UserError` naming ``where`` and ``key``."""
     if value is None:
         return None
     try:
         out = float(value)
     except (TypeError, ValueError):
-        raise UserError(f"{where}: attribute {key!r} is {value!r}; expected a number") from None
+        raise UserError(f"{where}: {key!r} is {value!r}; expected a number") from None
     if not np.isfinite(out):
-        raise UserError(f"{where}: attribute {key!r} is {out}; expected a finite number")
+        raise UserError(f"{where}: {key!r} is {out}; expected a finite number")
     return out
 
 
@@ -352,11 +350,8 @@ def write_d4rl(
     path = os.fspath(path)
     if validate:
         validate_d4rl_arrays(path, arrays)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
-    os.close(fd)
-    try:
+
+    def fill(tmp: Path) -> None:
         with h5py.File(tmp, "w") as f:
             for key, value in arrays.items():
                 f.create_dataset(key, data=np.asarray(value), compression=compression)
@@ -367,13 +362,6 @@ def write_d4rl(
                 meta = f.require_group("metadata")
                 for key, value in metadata.items():
                     _write_meta(meta, key, value)
-        # mkstemp makes 0o600 files; give the dataset the permissions open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+
+    atomic_write(path, fill)
     return path

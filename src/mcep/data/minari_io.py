@@ -16,8 +16,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,10 +30,12 @@ from mcep.data.d4rl import (
     check_numeric,
     one_line,
     open_hdf5,
+    optional_float,
     read_array,
 )
 from mcep.data.dataset import Dataset
 from mcep.errors import UserError
+from mcep.io_util import atomic_write_dir
 
 MAIN_FILE = "main_data.hdf5"
 METADATA_FILE = "metadata.json"
@@ -114,18 +114,6 @@ def _env_id(meta: Mapping[str, Any]) -> str | None:
             return str(spec["id"])
     env_id = meta.get("env_id")
     return None if env_id is None else str(env_id)
-
-
-def _optional_float(where: str, key: str, value: Any) -> float | None:
-    if value is None:
-        return None
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise UserError(f"{where}: {key!r} is {value!r}; expected a number") from None
-    if not np.isfinite(out):
-        raise UserError(f"{where}: {key!r} is {out}; expected a finite number")
-    return out
 
 
 def _as_rows(where: str, key: str, arr: np.ndarray) -> np.ndarray:
@@ -223,8 +211,8 @@ def load_minari(id_or_dir: str | os.PathLike, root: str | os.PathLike | None = N
         dones=np.concatenate(done_parts).astype(np.float32),
         episode_returns=np.asarray(returns, dtype=np.float64),
         env_id=_env_id(meta),
-        ref_min_score=_optional_float(meta_path, "ref_min_score", meta.get("ref_min_score")),
-        ref_max_score=_optional_float(meta_path, "ref_max_score", meta.get("ref_max_score")),
+        ref_min_score=optional_float(meta_path, "ref_min_score", meta.get("ref_min_score")),
+        ref_max_score=optional_float(meta_path, "ref_max_score", meta.get("ref_max_score")),
         source=os.fspath(id_or_dir),
         metadata=metadata,
     )
@@ -383,8 +371,7 @@ def write_minari(
     for key in _BULKY_KEYS + ("data_format", "jpeg_encoding"):
         meta.pop(key, None)
 
-    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
-    try:
+    def fill(tmp: Path) -> None:
         storage = MinariStorage.new(
             tmp / "data",
             observation_space=obs_space,
@@ -409,14 +396,6 @@ def write_minari(
                 )
             )
         storage.update_episodes(buffers)
-        if target.exists():  # overwrite: move the old one aside, then swap
-            trash = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old."))
-            os.replace(target, trash / "old")
-            os.replace(tmp, target)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+
+    atomic_write_dir(target, fill)
     return str(target)
