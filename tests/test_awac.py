@@ -3,6 +3,7 @@ test_plugin_identity.py)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -255,7 +256,12 @@ def test_awac_mcep_trains_and_evaluates(hopper_random, tmp_path, capsys):
         "awac-mcep", hopper_random, out=str(tmp_path / "mcep"), lambda_eval=[0.3, 0.6], **common
     )
     mcep = train(cfg)
-    assert load_run_config(mcep) == resolve(cfg, "Hopper-v5", act_dim=3)
+    recorded = load_run_config(mcep)
+    assert recorded.run.q_bound > 0  # the divergence bound, resolved from the data
+    expected = resolve(cfg, "Hopper-v5", act_dim=3)
+    assert recorded == dataclasses.replace(
+        expected, run=dataclasses.replace(expected.run, q_bound=recorded.run.q_bound)
+    )
 
     b = checkpoint_arrays(mcep)
     evals = [k for k in b if ".eval_actors" in k and "Dense" in k]

@@ -4,6 +4,7 @@ test_plugin_identity.py)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import replace
@@ -318,7 +319,12 @@ def test_dql_mcep_trains_and_evaluates(hopper_random, tmp_path, capsys):
         "dql-mcep", hopper_random, out=str(tmp_path / "mcep"), eta_eval=[2.5, 5.0], **common
     )
     mcep = train(cfg)
-    assert load_run_config(mcep) == resolve(cfg, "Hopper-v5", act_dim=3)
+    recorded = load_run_config(mcep)
+    assert recorded.run.q_bound > 0  # the divergence bound, resolved from the data
+    expected = resolve(cfg, "Hopper-v5", act_dim=3)
+    assert recorded == dataclasses.replace(
+        expected, run=dataclasses.replace(expected.run, q_bound=recorded.run.q_bound)
+    )
 
     b = checkpoint_arrays(mcep)
     ema = [k for k in b if ".base" in k and ".actor_ema" in k]

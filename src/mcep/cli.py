@@ -29,6 +29,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
     ("report",): ("mcep.report", "main", "score table over seeds and training curves of a run"),
     ("table",): ("mcep.report", "table_main", "datasets x algorithms score table over runs"),
     ("maze",): ("mcep.experiments.maze", "main", "the paper's toy maze (Figure 3)"),
+    ("results",): ("mcep.results", "main", "regenerate results/ tables and figures from raw files"),
     ("data", "info"): ("mcep.data.cli", "info_main", "describe a D4RL file or Minari dataset"),
     ("data", "collect"): ("mcep.collect", "collect_main", "train SAC, keep checkpoints+buffer"),
     ("data", "make"): ("mcep.collect", "make_main", "make a D4RL-style dataset"),

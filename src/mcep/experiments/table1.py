@@ -1,0 +1,420 @@
+"""The paper's main comparisons on our v5 datasets, regenerated from committed raw files.
+
+``results/table1-v5/`` holds, per job (one dataset and seed), the run's own ``config.json``,
+``run.json`` and ``metrics.jsonl`` under a folder per family (``td3bc-mcep/``, ``awac-mcep/``,
+``td3bc/`` for the stable-Q runs), and the JSON lines of ``mcep evaluate --select ...
+--json`` under ``inference/``. :func:`write_all` turns them into the tables, figures and the
+claim-by-claim verdicts; nothing in them is typed by hand, and running it twice writes the same
+bytes.
+
+What a row is: the normalised score (the dataset file's own v5 reference scores) of one
+policy, 10 episodes per evaluation; *last* = the final evaluation, *best* = each seed's best
+evaluation (optimistic); mean +- standard error over the seeds that have it; a seed that
+diverged is left out and named.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from mcep.report import diverged_seeds, markdown_table, mean_stderr, read_metrics
+
+DATASETS = [
+    f"{env}-{kind}-v5"
+    for kind in ("medium", "medium-replay")
+    for env in ("halfcheetah", "hopper", "walker2d")
+]
+# (family folder, policy role, strength): the paper's Table 1 columns
+TABLE1 = {
+    "TD3BC": ("td3bc-mcep", "target", 2.5),
+    "TD3BC-MCEP": ("td3bc-mcep", "evaluation", 10.0),
+    "AWAC": ("awac-mcep", "target", 1.0),
+    "AWAC-MCEP": ("awac-mcep", "evaluation", 0.6),
+}
+TD3BC_EVAL = (1.0, 2.5, 10.0, 30.0, 100.0)
+AWAC_EVAL = (1.4, 1.0, 0.6)  # stricter, equal, milder (Figure 7)
+STABLE_Q_ALPHAS = (2.5, 10.0, 30.0, 100.0)
+
+
+def dataset_label(config: dict) -> str:
+    name = Path(str(config.get("dataset", "?")).rstrip("/")).name
+    for suffix in (".hdf5", ".h5"):
+        name = name.removesuffix(suffix)
+    return name
+
+
+def load_family(root: Path, family: str) -> dict[str, list[dict]]:
+    """dataset -> every metrics row of that family's jobs on it (all seeds together); for
+    plain td3bc the key is (dataset, alpha_target)."""
+    found: dict = defaultdict(list)
+    for job in sorted((root / family).glob("*/config.json")):
+        config = json.loads(job.read_text())
+        key = dataset_label(config)
+        if family == "td3bc":
+            key = (key, float(config["alpha_target"]))
+        found[key] += read_metrics(job.parent / "metrics.jsonl")
+    return dict(found)
+
+
+def scores(rows: list[dict], role: str, strength: float, which: str = "last") -> list[float]:
+    """Per healthy seed, the last (or best) normalised score of one policy."""
+    gone = diverged_seeds(rows)
+    mine = [
+        r
+        for r in rows
+        if r.get("policy") == role
+        and abs(r["strength"] - strength) < 1e-9
+        and r["seed"] not in gone
+    ]
+    if not mine:
+        return []
+    out = []
+    for seed in sorted({r["seed"] for r in mine}):
+        seq = sorted((r for r in mine if r["seed"] == seed), key=lambda r: r["step"])
+        vals = [r["normalized_score"] for r in seq]
+        out.append(vals[-1] if which == "last" else max(vals))
+    return out
+
+
+def final_step(rows: list[dict]) -> int | None:
+    steps = [r["step"] for r in rows if "policy" in r]
+    return max(steps) if steps else None
+
+
+def cell(values: list[float]) -> str:
+    if not values:
+        return "-"
+    m, se = mean_stderr(values)
+    return f"{m:.1f} +- {se:.1f} ({len(values)})"
+
+
+def table1(fams: dict, which: str) -> str:
+    header = ["dataset", *TABLE1]
+    rows, means = [], defaultdict(list)
+    for d in DATASETS:
+        row = [d]
+        for col, (fam, role, s) in TABLE1.items():
+            vals = scores(fams[fam].get(d, []), role, s, which)
+            row.append(cell(vals))
+            if vals:
+                means[col].append(float(np.mean(vals)))
+        rows.append(row)
+    avg = ["average (datasets)"]
+    for col in TABLE1:
+        v = means[col]
+        avg.append(f"{np.mean(v):.1f} ({len(v)})" if v else "-")
+    rows.append(avg)
+    return markdown_table(header, rows)
+
+
+def strength_table(fams: dict) -> str:
+    header = ["dataset", "target alpha=2.5", *(f"eval alpha={a:g}" for a in TD3BC_EVAL)]
+    header += [f"plain td3bc alpha={a:g}" for a in STABLE_Q_ALPHAS]
+    rows = []
+    for d in DATASETS:
+        rows_d = fams["td3bc-mcep"].get(d, [])
+        row = [d, cell(scores(rows_d, "target", 2.5))]
+        row += [cell(scores(rows_d, "evaluation", a)) for a in TD3BC_EVAL]
+        for a in STABLE_Q_ALPHAS:
+            plain = fams["td3bc"].get((d, a), [])
+            verdict = stable_q(plain)
+            row.append("-" if verdict is None else f"{cell(scores(plain, 'target', a))} {verdict}")
+        rows.append(row)
+    return markdown_table(header, rows)
+
+
+def stable_q(rows: list[dict]) -> str | None:
+    """ "Q bounded" if no seed of a plain run was caught by the divergence guard, else which."""
+    if not rows:
+        return None
+    gone = diverged_seeds(rows)
+    if not gone:
+        return "Q bounded"
+    return "Q diverged (seed " + ", ".join(str(s) for s in sorted(gone)) + ")"
+
+
+def ablation_table(fams: dict) -> str:
+    header = ["dataset"]
+    header += [f"TD3BC eval alpha={a:g}" for a in (1.0, 2.5, 10.0)]
+    header += [f"AWAC eval lambda={x:g}" for x in AWAC_EVAL]
+    rows = []
+    for d in DATASETS:
+        t, a = fams["td3bc-mcep"].get(d, []), fams["awac-mcep"].get(d, [])
+        row = [d, *(cell(scores(t, "evaluation", s)) for s in (1.0, 2.5, 10.0))]
+        row += [cell(scores(a, "evaluation", s)) for s in AWAC_EVAL]
+        rows.append(row)
+    return markdown_table(header, rows)
+
+
+def load_inference(root: Path) -> list[dict]:
+    rows = []
+    for path in sorted((root / "inference").glob("*.jsonl")):
+        for line in path.read_text().splitlines():
+            rec = json.loads(line)
+            rec["dataset"] = path.stem.split("__")[0]
+            rows.append(rec)
+    return rows
+
+
+def inference_table(records: list[dict]) -> str:
+    groups: dict = defaultdict(list)
+    for r in records:
+        method = (r.get("selection") or {}).get("method", "none")
+        groups[(r["dataset"], r["policy"], r["strength"], method)].append(r["normalized_score"])
+    keys = sorted({k[:3] for k in groups})
+    rows = [
+        [d, f"{role} {s:g}", *(cell(groups.get((d, role, s, m), [])) for m in METHODS)]
+        for d, role, s in keys
+    ]
+    return markdown_table(["dataset", "policy", *METHODS], rows)
+
+
+METHODS = ("none", "argmax", "softmax")
+
+
+def first_legend(axes, **kw) -> None:
+    """A legend on the first of ``axes`` that has labelled lines (none if none has)."""
+    for ax in axes:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(**kw)
+            return
+
+
+def plot_strengths(fams: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7), sharex=True)
+    for ax, d in zip(axes.ravel(), DATASETS, strict=True):
+        rows = fams["td3bc-mcep"].get(d, [])
+        pts = [(a, scores(rows, "evaluation", a)) for a in TD3BC_EVAL]
+        pts = [(a, mean_stderr(v)) for a, v in pts if v]
+        if pts:
+            xs = [a for a, _ in pts]
+            ms = np.array([m for _, (m, _) in pts])
+            ses = np.array([se for _, (_, se) in pts])
+            ax.errorbar(xs, ms, yerr=ses, marker="o", color="tab:orange", label="evaluation")
+        target = scores(rows, "target", 2.5)
+        if target:
+            ax.axhline(np.mean(target), color="tab:blue", ls="--", label="target (alpha 2.5)")
+        for a in STABLE_Q_ALPHAS:
+            plain = fams["td3bc"].get((d, a), [])
+            if plain:
+                v = scores(plain, "target", a)
+                ok = not diverged_seeds(plain)
+                mark = {"marker": "s", "color": "tab:green" if ok else "tab:red"}
+                if v:
+                    ax.plot([a], [np.mean(v)], ls="none", **mark)
+        ax.set_xscale("log")
+        ax.set_title(d, fontsize=10)
+        ax.grid(alpha=0.3)
+    first_legend(axes.ravel(), fontsize=8)
+    for ax in axes[1]:
+        ax.set_xlabel("alpha (evaluation policy; squares: plain TD3BC, green = Q bounded)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("normalised score (last)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100, metadata={"Software": None})
+    plt.close(fig)
+
+
+def plot_curves(fams: dict, path: Path) -> None:
+    """Figure 4: score and the critic's Q(s, pi(s)) against updates, per dataset."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(4, 6, figsize=(20, 11))
+    for j, d in enumerate(DATASETS):
+        for i, (fam, slots) in enumerate(
+            (("td3bc-mcep", (("target", 2.5), ("evaluation", 10.0))),
+             ("awac-mcep", (("target", 1.0), ("evaluation", 0.6))))
+        ):  # fmt: skip
+            rows = fams[fam].get(d, [])
+            gone = diverged_seeds(rows)
+            for metric, ax in (
+                ("normalized_score", axes[2 * i, j]),
+                ("q_policy", axes[2 * i + 1, j]),
+            ):
+                for role, s in slots:
+                    mine = [
+                        r
+                        for r in rows
+                        if r.get("policy") == role and r["strength"] == s and r["seed"] not in gone
+                    ]
+                    steps = sorted({r["step"] for r in mine})
+                    if not steps:
+                        continue
+                    m = [np.mean([r[metric] for r in mine if r["step"] == t]) for t in steps]
+                    ax.plot(
+                        steps, m, ls="-" if role == "evaluation" else "--", label=f"{role} {s:g}"
+                    )
+                ax.set_title(f"{fam} {d}", fontsize=8)
+                ax.grid(alpha=0.3)
+                if j == 0:
+                    ax.set_ylabel("score" if metric == "normalized_score" else "Q(s, pi(s))")
+    first_legend(axes[0], fontsize=7)
+    first_legend(axes[2], fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80, metadata={"Software": None})
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------
+# the paper's claims, one verdict each, from the same numbers
+
+
+def claims(fams: dict, inference: list[dict]) -> str:
+    lines = []
+    # (i) evaluation beats target, per dataset
+    per = []
+    for fam, (_, role_t, s_t), (_, role_e, s_e) in (
+        ("td3bc-mcep", TABLE1["TD3BC"], TABLE1["TD3BC-MCEP"]),
+        ("awac-mcep", TABLE1["AWAC"], TABLE1["AWAC-MCEP"]),
+    ):
+        for d in DATASETS:
+            rows = fams[fam].get(d, [])
+            t, e = scores(rows, role_t, s_t), scores(rows, role_e, s_e)
+            if len(t) >= 2 and len(t) == len(e):
+                diff = np.asarray(e) - np.asarray(t)  # paired by seed
+                m, se = mean_stderr(diff)
+                clear = m - 2 * se > 0
+                per.append((fam, d, m, se, clear, len(t)))
+    lines.append("## (i) The evaluation policy beats the target policy")
+    if not per:
+        lines.append("Not enough runs yet (needs 2 or more seeds of a dataset).")
+    for fam, d, m, se, clear, n in per:
+        verdict = "supported" if clear else ("not supported" if m <= 0 else "within noise")
+        lines.append(
+            f"- {fam} {d}: evaluation - target = {m:+.1f} +- {se:.1f} over {n} seeds "
+            f"(paired): {verdict}"
+        )
+    # (ii) milder helps up to a point, then hurts
+    lines.append("")
+    lines.append("## (ii) Milder evaluation strengths help up to a point, then hurt")
+    found = False
+    for d in DATASETS:
+        rows = fams["td3bc-mcep"].get(d, [])
+        pts = [(a, scores(rows, "evaluation", a)) for a in TD3BC_EVAL]
+        pts = [(a, float(np.mean(v))) for a, v in pts if v]
+        if len(pts) == len(TD3BC_EVAL):
+            found = True
+            best = max(pts, key=lambda p: p[1])
+            interior = best[0] not in (TD3BC_EVAL[0], TD3BC_EVAL[-1])
+            verdict = "supported (an interior alpha is best)" if interior else "not supported"
+            listed = ", ".join(f"{a:g}: {v:.1f}" for a, v in pts)
+            lines.append(
+                f"- {d} (TD3BC-MCEP, last score by alpha^e: {listed}): best {best[0]:g}, {verdict}"
+            )
+    if not found:
+        lines.append("Not enough runs yet.")
+    # (iii) a mild target constraint destabilises Q
+    lines.append("")
+    lines.append("## (iii) A mild target constraint destabilises Q on some datasets")
+    stable = [
+        (d, a, stable_q(fams["td3bc"].get((d, a), [])))
+        for d in DATASETS
+        for a in STABLE_Q_ALPHAS
+        if fams["td3bc"].get((d, a))
+    ]
+    if not stable:
+        lines.append("Not run yet (plain TD3BC at alpha 2.5 / 10 / 30 / 100, protocol 4).")
+    for d, a, v in stable:
+        lines.append(f"- plain TD3BC alpha {a:g} on {d}: {v}")
+    if stable:
+        any_bad = any("diverged" in v for _, _, v in stable)
+        verdict = "supported" if any_bad else "not supported (every Q stayed within the guard)"
+        lines.append(f"- verdict: {verdict}")
+    # (iv) inference-time selection adds little
+    lines.append("")
+    lines.append("## (iv) Inference-time action selection on top of either policy adds little")
+    if not inference:
+        lines.append("Not run yet (protocol 3).")
+    else:
+        groups: dict = defaultdict(list)
+        for r in inference:
+            method = (r.get("selection") or {}).get("method", "none")
+            groups[(r["dataset"], r["policy"], r["strength"], method)].append(r["normalized_score"])
+        for d, role, s in sorted({k[:3] for k in groups}):
+            base = groups.get((d, role, s, "none"), [])
+            for method in ("argmax", "softmax"):
+                sel = groups.get((d, role, s, method), [])
+                if base and sel:
+                    gain = float(np.mean(sel) - np.mean(base))
+                    verdict = "adds little" if abs(gain) < 5 else ("helps" if gain > 0 else "hurts")
+                    lines.append(f"- {d} {role} {s:g}, {method}: {gain:+.1f} points ({verdict})")
+    return "\n".join(lines) + "\n"
+
+
+def budget_note(fams: dict) -> str:
+    steps = {final_step(rows) for fam in ("td3bc-mcep", "awac-mcep") for rows in fams[fam].values()}
+    steps.discard(None)
+    seeds = {
+        d: len({r["seed"] for r in rows if "policy" in r})
+        for fam in ("td3bc-mcep", "awac-mcep")
+        for d, rows in fams[fam].items()
+    }
+    low, high = (min(seeds.values()), max(seeds.values())) if seeds else (0, 0)
+    return (
+        f"Budget: last evaluation at update(s) {sorted(steps) or '-'} (the paper: 1M); seeds per "
+        f"dataset and family: {low}-{high}"
+        " (the paper: 5); 10 episodes per evaluation; reference scores: each v5 dataset's own "
+        "(random and expert SAC policies on the v5 environment), not D4RL v2's."
+    )
+
+
+def write_all(root: str | Path = "results/table1-v5") -> list[Path]:
+    """Regenerate every table and figure of ``root`` from its raw files."""
+    root = Path(root)
+    fams = {f: load_family(root, f) for f in ("td3bc-mcep", "awac-mcep", "td3bc")}
+    inference = load_inference(root)
+    note = budget_note(fams)
+    what = (
+        "Cells: normalised score, mean +- standard error over seeds (their number in brackets); "
+        "*average*: the mean over the datasets a column has (their number)."
+    )
+    files = {
+        "table1.md": (
+            "# Table 1 on v5 datasets (last evaluation)",
+            f"{table1(fams, 'last')}\n\n{what}\n\n{note}",
+        ),
+        "table1-best.md": (
+            "# Table 1 on v5 datasets (each seed's best evaluation, optimistic)",
+            f"{table1(fams, 'best')}\n\n{what}\n\n{note}",
+        ),
+        "strengths.md": (
+            "# Score against the evaluation strength (Figure 5), and the stable-Q zone",
+            f"{strength_table(fams)}\n\nTD3BC-MCEP runs: target alpha 2.5, every alpha^e in one "
+            "run. Plain TD3BC columns: separate runs at that alpha, with whether the divergence "
+            f"guard caught any seed.\n\n{note}",
+        ),
+        "ablation.md": (
+            "# Stricter, equal and milder evaluation constraints (Figure 7)",
+            f"{ablation_table(fams)}\n\nTD3BC target alpha 2.5 (so alpha^e 1 is stricter, 2.5 "
+            "equal, 10 milder); AWAC target lambda 1.0 (lambda^e 1.4 stricter, 1.0 equal, 0.6 "
+            f"milder).\n\n{note}",
+        ),
+        "inference.md": (
+            "# Inference-time action selection (paper section 5.4)",
+            (inference_table(inference) if inference else "Not run yet.")
+            + "\n\nFinal checkpoints; `mcep evaluate --select argmax|softmax` (50 candidates).",
+        ),
+        "claims.md": (
+            "# The paper's claims against these runs",
+            note + "\n\n" + claims(fams, inference).rstrip(),
+        ),
+    }
+    written = []
+    for name, (title, body) in files.items():
+        (root / name).write_text(f"{title}\n\n{body}\n")
+        written.append(root / name)
+    plot_strengths(fams, root / "strengths.png")
+    plot_curves(fams, root / "curves.png")
+    return [*written, root / "strengths.png", root / "curves.png"]

@@ -1,0 +1,63 @@
+"""``mcep results``: regenerate every committed table and figure under ``results/`` from the
+committed raw files (what ``make results`` runs). Running it twice writes the same bytes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+
+@dataclass
+class ResultsConfig:
+    """Regenerate the tables and figures under results/ from the raw files committed there."""
+
+    root: str = "results"
+    """The results folder."""
+
+
+def run_directories(root: Path) -> list[Path]:
+    """Committed run directories (config.json, run.json, metrics.jsonl) outside table1-v5,
+    whose job folders feed its own tables instead."""
+    found = []
+    for cfg in sorted(root.rglob("config.json")):
+        run = cfg.parent
+        if (run / "run.json").is_file() and (run / "metrics.jsonl").is_file():
+            if "table1-v5" not in run.relative_to(root).parts:
+                found.append(run)
+    return found
+
+
+def regenerate(root: Path) -> list[Path]:
+    from mcep.collect.recipes import write_results_table
+    from mcep.experiments.table1 import write_all
+    from mcep.report import (
+        diverged_note,
+        plot_curves,
+        read_metrics,
+        score_summary,
+        summary_markdown,
+    )
+
+    written = []
+    for run in run_directories(root):
+        rows = read_metrics(run / "metrics.jsonl")
+        text = summary_markdown(score_summary(rows), run.name)
+        if diverged_note(rows):
+            text += "\n" + diverged_note(rows) + "\n"
+        (run / "summary.md").write_text(text)
+        plot_curves(rows, run / "curves.png")
+        written += [run / "summary.md", run / "curves.png"]
+    if list((root / "datasets").glob("*-v5.json")):
+        written.append(write_results_table(root / "datasets"))
+    if (root / "table1-v5").is_dir():
+        written += write_all(root / "table1-v5")
+    return written
+
+
+def main(argv: list[str]) -> int:
+    cfg = tyro.cli(ResultsConfig, args=argv, prog="mcep results")
+    for path in regenerate(Path(cfg.root)):
+        print(path)
+    return 0
