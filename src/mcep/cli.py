@@ -124,6 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as err:
         print(f"mcep: error: {err}", file=sys.stderr)
         return getattr(err, "exit_code", 2)
+    except BrokenPipeError:  # e.g. `mcep data info X | head`
+        sys.stderr.close()
+        return 0
     except OSError as err:  # a write that failed: full or read-only disk, permissions
         where = f"{err.filename}: " if err.filename else ""
         print(f"mcep: error: {where}{err.strerror or err}", file=sys.stderr)
@@ -131,9 +134,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mcep: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # e.g. `mcep data info X | head`
-        sys.stderr.close()
-        return 0
 
 
 if __name__ == "__main__":
