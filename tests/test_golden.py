@@ -44,3 +44,6 @@ def test_rows_equal_the_recorded_ones(name, hopper_random, tmp_path, capsys):
     header, *expected = (GOLDEN / f"{name}.jsonl").read_text().splitlines()
     assert json.loads(header)["recorded_with"][3] == name
     assert (out / "metrics.jsonl").read_text().splitlines() == expected
+    # and its record leaves nothing for the code to pick: every value resolved
+    record = json.loads((out / "config.json").read_text())
+    assert [k for k, v in record.items() if v is None] == [] and record["algo"] == name
