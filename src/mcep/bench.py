@@ -7,6 +7,7 @@ on the device, updates in compiled chunks exactly as ``mcep train`` runs them.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass
 
@@ -40,6 +41,9 @@ class BenchConfig:
     """Transitions per update."""
     json: bool = False
     """Print only the JSON line."""
+    threads: int | None = None
+    """Run XLA on this many cores (pinned to free ones, as each `mcep sweep --ray` task on CPU
+    is); default: every core of the process."""
 
 
 def synthetic_data(n: int, obs_dim: int, act_dim: int, seed: int = 0):
@@ -90,6 +94,8 @@ def measure(agent, cfg: BenchConfig) -> dict:
         "batch_size": cfg.batch_size,
         "steps_timed": n_chunks * cfg.chunk,
         "device": jax.devices()[0].platform,
+        "threads": cfg.threads,
+        "cores": sorted(os.sched_getaffinity(0)),
     }
 
 
@@ -113,6 +119,12 @@ def main(argv: list[str]) -> int:
             raise UserError(
                 f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}"
             )
+    if cfg.threads is not None:
+        if cfg.threads <= 0:
+            raise UserError(f"--threads must be positive, got {cfg.threads}")
+        from mcep.cores import limit_cores
+
+        limit_cores(cfg.threads)  # before build() imports JAX
     result = measure(build(cfg), cfg)
     print(json.dumps(result))
     return 0
