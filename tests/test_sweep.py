@@ -1,4 +1,4 @@
-"""`mcep sweep`: jobs from a TOML grid, shards, skip/resume/extend, locks, commands, report."""
+"""`mcep sweep`: TOML grids, [resources], skip/resume/extend, claims, commands, report."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ import sys
 import pytest
 
 from mcep.errors import UserError
-from mcep.sweep import in_shard, load_sweep, parse_shard, train_command
+from mcep.sweep import Resources, load_resources, load_sweep, train_command
 
 
-def write_spec(path, dataset, steps=20, grid="alpha_target = [2.5, 5.0]", extra=""):
+def write_spec(path, dataset, steps=20, grid="alpha_target = [2.5, 5.0]", extra="", resources=""):
     path.write_text(
         f"""
 out = "{path.parent / "sweep"}"
@@ -37,12 +37,13 @@ hidden = [8]
 
 [grid]
 {grid}
+{resources}
 """
     )
     return path
 
 
-def test_jobs_names_order_and_shards(tmp_path):
+def test_jobs_names_and_order(tmp_path):
     spec = write_spec(
         tmp_path / "s.toml",
         "data/x.hdf5",
@@ -61,8 +62,8 @@ def test_jobs_names_order_and_shards(tmp_path):
         j.config.params.hidden == (8,) and j.config.params.alpha_eval == (10.0,) for j in jobs
     )
     assert all(j.config.run.out == str(out / j.name) for j in jobs)
-    assert [j.index for j in jobs if in_shard(j, parse_shard("2/3"))] == [1, 4, 7]
-    assert sorted(j.index for k in (1, 2, 3) for j in jobs if in_shard(j, (k, 3))) == list(range(8))
+    assert [j.index for j in jobs] == list(range(8))
+    assert load_resources(spec) == Resources(cpus=1.0, gpus=0.0, max_retries=3)
 
 
 @pytest.mark.parametrize(
@@ -88,12 +89,35 @@ def test_bad_sweep_files_give_one_line_errors(tmp_path, grid, extra, message):
     assert "\n" not in str(err.value)
 
 
-def test_bad_shard_and_missing_file(tmp_path):
-    for text in ("0/2", "3/2", "2", "a/b"):
-        with pytest.raises(UserError, match="expected K/N"):
-            parse_shard(text)
+def test_missing_file(tmp_path):
     with pytest.raises(UserError, match="no such sweep file"):
         load_sweep(tmp_path / "missing.toml")
+
+
+def test_resources(tmp_path):
+    table = "[resources]\ncpus = 0.5\ngpus = 0.25\nmax_retries = 0"
+    spec = write_spec(tmp_path / "s.toml", "data/x.hdf5", resources=table)
+    assert load_resources(spec) == Resources(cpus=0.5, gpus=0.25, max_retries=0)
+    assert len(load_sweep(spec)[1]) == 2  # the jobs do not change
+
+
+@pytest.mark.parametrize(
+    "table, message",
+    [
+        ("cpu = 1", "[resources]: unknown key(s) ['cpu']; expected cpus, gpus, max_retries"),
+        ("cpus = -1", "cpus = -1; expected a number >= 0"),
+        ("cpus = 0", "cpus = 0; a job needs some CPU"),
+        ("gpus = 'one'", "gpus = 'one'; expected a number >= 0"),
+        ("max_retries = 1.5", "max_retries = 1.5; expected a whole number >= 0"),
+        ("max_retries = -2", "max_retries = -2; expected a whole number >= 0"),
+    ],
+)
+def test_bad_resources_give_one_line_errors(tmp_path, table, message):
+    spec = write_spec(tmp_path / "s.toml", "data/x.hdf5", resources="[resources]\n" + table)
+    with pytest.raises(UserError) as err:
+        load_resources(spec)
+    assert message in str(err.value) and str(spec) in str(err.value)
+    assert "\n" not in str(err.value)
 
 
 def test_commands_parse_back_to_the_same_config(tmp_path):
@@ -118,28 +142,26 @@ def run(capsys, *args):
     return captured.out
 
 
-def test_shards_skip_resume_extend_locks_and_report(hopper_random, tmp_path, capsys):
+def test_skip_resume_extend_claims_and_report(hopper_random, tmp_path, capsys):
     from mcep.train import train
 
     spec = write_spec(tmp_path / "s.toml", hopper_random)
     _, jobs = load_sweep(spec)
-    printed = run(capsys, spec, "--shard", "1/2")
-    assert "shard 1/2 has 1 of 2 jobs" in printed and "[job 0]" in printed
-    assert "[job 1]" not in printed
-    listing = run(capsys, spec, "--list", "--shard", "1/2")
-    assert "done (step 20/20)" in listing and "pending" in listing
 
     # A live claim (this very process) keeps the job for its owner; a dead one is taken over.
     claim = tmp_path / "sweep" / jobs[1].name / ".claim"
     claim.parent.mkdir(parents=True)
     claim.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "since": "t"}))
-    assert "running" in run(capsys, spec, "--list")
-    printed = run(capsys, spec, "--shard", "2/2")
+    printed = run(capsys, spec)
+    assert "[job 0] alpha_target=2.5: trained to step 20" in printed
     assert f"skipped: {claim.parent}: being written by pid {os.getpid()}" in printed
+    listing = run(capsys, spec, "--list")
+    assert "done (step 20/20)" in listing and "running" in listing
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     claim.write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid, "since": "t"}))
-    assert "trained to step 20" in run(capsys, spec, "--shard", "2/2")
+    printed = run(capsys, spec)
+    assert "trained to step 20" in printed and "done already (step 20)" in printed
     assert not claim.exists()
     assert run(capsys, spec).count("done already") == 2
 

@@ -24,7 +24,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
     ("evaluate",): ("mcep.evaluate", "main", "evaluate the latest checkpoint of a run"),
     ("demo",): ("mcep.demo", "main", "make a small dataset, train TD3BC-MCEP, print scores"),
     ("bench",): ("mcep.bench", "main", "measure update throughput at the paper's sizes"),
-    ("sweep",): ("mcep.sweep", "main", "a grid of training runs from a TOML file, in shards"),
+    ("sweep",): ("mcep.sweep", "main", "a grid of training runs from a TOML file, here or on Ray"),
     ("choose",): ("mcep.choose", "main", "choose the evaluation strength offline (FQE)"),
     ("report",): ("mcep.report", "main", "score table over seeds and training curves of a run"),
     ("table",): ("mcep.report", "table_main", "datasets x algorithms score table over runs"),

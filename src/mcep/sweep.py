@@ -21,14 +21,20 @@ error. Several ``[[grid]]`` tables instead of one ``[grid]`` add up their jobs (
 many alphas, then TD3BC-MCEP at one). A job's directory is named by its grid values
 (``dataset=hopper-medium-v5__alpha_target=2.5``).
 
-Jobs are numbered in a fixed order, so ``--shard K/N`` gives machine K of N the jobs
-``K-1, K-1+N, ...`` with no coordination: copy the file to every machine, run one shard on
-each, then bring the job directories together and ``--report``. A job that is done is
-skipped; one that was interrupted continues from its checkpoint, exactly (``mcep train
---resume``); one whose file asks for more steps is extended. On a shared file system the
-run directory's claim (``mcep.rundir.RunClaim``) keeps two processes off the same job.
-``--commands`` prints each job as an ``mcep train`` command instead, for a scheduler of your
-own. A job whose seeds diverged is reported, and the sweep exits non-zero at the end.
+An optional ``[resources]`` table says what one job needs when the sweep runs on Ray
+(``--ray``, see :mod:`mcep.sweep_ray`)::
+
+    [resources]
+    cpus = 1          # cores per job (XLA on CPU is pinned to that many)
+    gpus = 0.25       # a quarter of a GPU: four jobs share one
+    max_retries = 3   # a job whose worker or node dies is started again this often
+
+Without ``--ray`` the jobs run one after the other in this process. Either way a job that is
+done is skipped; one that was interrupted continues from its checkpoint, exactly (``mcep train
+--resume``); one whose file asks for more steps is extended. The run directory's claim
+(``mcep.rundir.RunClaim``) keeps two processes off the same job. ``--commands`` prints each
+job as an ``mcep train`` command instead, for a scheduler of your own. A job whose seeds
+diverged is reported, and the sweep exits non-zero at the end.
 """
 
 from __future__ import annotations
@@ -49,17 +55,25 @@ from mcep.errors import UserError
 
 @dataclass
 class SweepConfig:
-    """Run (a shard of) a grid of training runs described by a TOML sweep file."""
+    """Run a grid of training runs described by a TOML sweep file, here or on a Ray cluster."""
 
     spec: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SWEEP_FILE")]
-    """The sweep file (TOML): out, [train] fixed settings, [grid] lists of values."""
-    shard: str = "1/1"
-    """K/N: run only the jobs of shard K of N (jobs K-1, K-1+N, ...), e.g. 2/4 on the second
-    of four machines."""
+    """The sweep file (TOML): out, [train] fixed settings, [grid] lists of values,
+    [resources] per job on Ray."""
+    ray: bool = False
+    """Run each job as a Ray task (the file's [resources] per job, retries, a live view)
+    instead of one after the other in this process."""
+    address: str | None = None
+    """With --ray: 'auto' or HOST:PORT of a running cluster (`ray start --head`); default: a
+    Ray instance started on this machine for the sweep."""
+    ray_cpus: int | None = None
+    """With --ray and no --address: CPUs of the local Ray instance (default: every core)."""
+    refresh: float = 5.0
+    """With --ray: seconds between redraws of the live view."""
     list: bool = False
-    """List every job with its shard and status (pending, at step X, done) and run nothing."""
+    """List every job with its status (pending, at step X, done) and run nothing."""
     commands: bool = False
-    """Print the `mcep train` command of each job of this shard and run nothing."""
+    """Print the `mcep train` command of each job and run nothing."""
     report: bool = False
     """Print a table of every job's last evaluation (mean +- standard error over seeds) and
     run nothing."""
@@ -68,6 +82,15 @@ class SweepConfig:
     file."""
     progress: bool = True
     """Show progress bars while training."""
+
+
+@dataclass(frozen=True)
+class Resources:
+    """What one job of a sweep asks of a Ray node (the sweep file's [resources])."""
+
+    cpus: float = 1.0
+    gpus: float = 0.0
+    max_retries: int = 3
 
 
 @dataclass(frozen=True)
@@ -94,24 +117,56 @@ def _label(value: Any) -> str:
     return re.sub(r"[^A-Za-z0-9._+-]", "_", text)
 
 
-def load_sweep(path: str | Path) -> tuple[Path, list[Job]]:
-    """(out directory, jobs) of a sweep file, every job's config checked."""
+def _read_spec(path: Path) -> dict:
     import tomllib
 
-    from mcep.config import from_json
-
-    path = Path(path)
     try:
         spec = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise UserError(f"{path}: no such sweep file") from None
     except tomllib.TOMLDecodeError as err:
         raise UserError(f"{path}: not valid TOML ({err})") from None
-    unknown = set(spec) - {"out", "train", "grid"}
+    unknown = set(spec) - {"out", "train", "grid", "resources"}
     if unknown:
         raise UserError(
-            f"{path}: unknown top-level key(s) {sorted(unknown)}; expected out, [train], [grid]"
+            f"{path}: unknown top-level key(s) {sorted(unknown)}; expected out, [train], [grid], "
+            "[resources]"
         )
+    return spec
+
+
+def load_resources(path: str | Path) -> Resources:
+    """The per-job [resources] of a sweep file (defaults where it has none)."""
+    path = Path(path)
+    table = _read_spec(path).get("resources", {})
+    if not isinstance(table, dict):
+        raise UserError(f"{path}: [resources] must be a table (cpus, gpus, max_retries)")
+    unknown = set(table) - {"cpus", "gpus", "max_retries"}
+    if unknown:
+        raise UserError(
+            f"{path} [resources]: unknown key(s) {sorted(unknown)}; expected cpus, gpus, "
+            "max_retries"
+        )
+    for key in ("cpus", "gpus"):
+        value = table.get(key, 0)
+        if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
+            raise UserError(f"{path} [resources]: {key} = {value!r}; expected a number >= 0")
+    if table.get("cpus", 1) == 0:
+        raise UserError(f"{path} [resources]: cpus = 0; a job needs some CPU (e.g. 1 or 0.5)")
+    retries = table.get("max_retries", 3)
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise UserError(
+            f"{path} [resources]: max_retries = {retries!r}; expected a whole number >= 0"
+        )
+    return Resources(float(table.get("cpus", 1)), float(table.get("gpus", 0)), int(retries))
+
+
+def load_sweep(path: str | Path) -> tuple[Path, list[Job]]:
+    """(out directory, jobs) of a sweep file, every job's config checked."""
+    from mcep.config import from_json
+
+    path = Path(path)
+    spec = _read_spec(path)
     if not isinstance(spec.get("out"), str) or not spec["out"]:
         raise UserError(f"{path}: 'out' (the directory for the job directories) is required")
     out = Path(spec["out"])
@@ -148,18 +203,6 @@ def load_sweep(path: str | Path) -> tuple[Path, list[Job]]:
             cfg = from_json(settings, where=f"{path}: job {index} ({name})")
             jobs.append(Job(index, name, values, cfg))
     return out, jobs
-
-
-def parse_shard(text: str) -> tuple[int, int]:
-    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
-    if not m or not 1 <= int(m.group(1)) <= int(m.group(2)):
-        raise UserError(f"--shard {text!r}: expected K/N with 1 <= K <= N, e.g. 2/4")
-    return int(m.group(1)), int(m.group(2))
-
-
-def in_shard(job: Job, shard: tuple[int, int]) -> bool:
-    k, n = shard
-    return job.index % n == k - 1
 
 
 # ----------------------------------------------------------------------------------------------
@@ -207,9 +250,10 @@ def train_command(job: Job) -> str:
     return " ".join(["mcep", "train", *(shlex.quote(a) for a in flags_of(job.config))])
 
 
-def run_job(job: Job, progress: bool) -> tuple[bool, str]:
+def run_job(job: Job, progress: bool, force: bool = False) -> tuple[bool, str]:
     """Train, continue or extend one job: (ok, what happened). Its run directory is claimed
-    for the time (mcep.rundir.RunClaim): a job that another process is writing is skipped."""
+    for the time (mcep.rundir.RunClaim): a job that another process is writing is skipped;
+    ``force`` takes over a claim that is known to be stale (see mcep.sweep_ray)."""
     from mcep.rundir import Claimed
     from mcep.train import Diverged, train
 
@@ -219,7 +263,7 @@ def run_job(job: Job, progress: bool) -> tuple[bool, str]:
     _check_same_config(job)
     out = Path(job.config.run.out)
     try:
-        train(job.config, resume=(out / "config.json").exists(), progress=progress)
+        train(job.config, resume=(out / "config.json").exists(), progress=progress, force=force)
     except Claimed as err:
         return True, f"skipped: {err}"
     except Diverged as err:
@@ -289,9 +333,8 @@ def main(argv: list[str]) -> int:
     from mcep.report import format_table, markdown_table, write_made_by
 
     args = tyro.cli(SweepConfig, args=argv, prog="mcep sweep")
-    shard = parse_shard(args.shard)
     out, jobs = load_sweep(args.spec)
-    mine = [j for j in jobs if in_shard(j, shard)]
+    resources = load_resources(args.spec)
     if args.list:
         rows = []
         for j in jobs:
@@ -299,12 +342,12 @@ def main(argv: list[str]) -> int:
             shown = (
                 f"{status} (step {step}/{j.config.run.steps})" if status != "pending" else status
             )
-            rows.append([j.index, (j.index % shard[1]) + 1, j.name, shown])
-        print(f"{args.spec}: {len(jobs)} jobs under {out} (shards of {shard[1]})")
-        print(format_table(["job", "shard", "name", "status"], rows))
+            rows.append([j.index, j.name, shown])
+        print(f"{args.spec}: {len(jobs)} jobs under {out}")
+        print(format_table(["job", "name", "status"], rows))
         return 0
     if args.commands:
-        for j in mine:
+        for j in jobs:
             print(train_command(j))
         return 0
     if args.report:
@@ -314,9 +357,15 @@ def main(argv: list[str]) -> int:
         if args.out:
             write_made_by(args.out, f"Sweep {args.spec}", "mcep sweep", argv, text)
         return 0
-    print(f"{args.spec}: shard {shard[0]}/{shard[1]} has {len(mine)} of {len(jobs)} jobs")
+    if args.address is not None and not args.ray:
+        raise UserError("--address needs --ray (it names the Ray cluster to run the jobs on)")
+    if args.ray:
+        from mcep.sweep_ray import run_on_ray
+
+        return run_on_ray(args, out, jobs, resources)
+    print(f"{args.spec}: {len(jobs)} jobs")
     failed = []
-    for j in mine:
+    for j in jobs:
         print(f"[job {j.index}] {j.name}: starting", flush=True)
         ok, what = run_job(j, args.progress)
         print(f"[job {j.index}] {j.name}: {what}", flush=True)
