@@ -81,13 +81,22 @@ def status_path(out: Path, job: Job) -> Path:
 
 
 def _job_task(
-    job: Job, threads: int, status_file: str, token: str, stale: dict | None
+    job: Job, threads: int, cwd: str, status_file: str, token: str, stale: dict | None
 ) -> tuple[bool, str]:
     """One attempt at one job, in its own Ray worker process."""
     from mcep.cores import limit_cores
 
     cores = limit_cores(threads)  # first: JAX is not imported yet in this fresh worker
     import ray
+
+    # The sweep file's relative paths (out, datasets) mean the same on every node as where
+    # the sweep was started, and config.json records them as a run without Ray would.
+    if not os.path.isdir(cwd):
+        raise UserError(
+            f"{socket.gethostname()}: no directory {cwd} (where the sweep was started; its "
+            "relative paths are relative to it)"
+        )
+    os.chdir(cwd)
 
     from mcep.rundir import claim_owner, write_json
     from mcep.sweep import run_job
@@ -322,8 +331,8 @@ def run_on_ray(args: Any, out: Path, jobs: list[Job], resources: Resources) -> i
 
         def submit(v: JobView) -> None:
             v.token, v.state, v.node = uuid.uuid4().hex, "submitted", ""
-            path = str(status_path(out, v.job))
-            running[remote.remote(v.job, threads, path, v.token, v.stale)] = v
+            path = str(status_path(out, v.job).absolute())
+            running[remote.remote(v.job, threads, os.getcwd(), path, v.token, v.stale)] = v
 
         for v in views:
             status, v.step = job_status(v.job)
