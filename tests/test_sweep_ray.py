@@ -168,3 +168,28 @@ def test_unknown_flag_combination_needs_no_ray(tmp_path):
 
     with pytest.raises(UserError, match="--ray-cpus must be positive"):
         connect(None, 0)
+
+
+def test_live_view_redraws_in_place_on_a_terminal(tmp_path):
+    import io
+
+    from mcep.sweep_ray import JobView, LiveView
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    _, jobs = load_sweep(write_spec(tmp_path / "s.toml", "data/x.hdf5"))
+    views = [JobView(j, state="submitted") for j in jobs]
+    screen = Terminal()
+    view = LiveView(screen)
+    view.draw(views)
+    views[0].state, views[0].node, views[0].step = "running", "node-2", 10
+    views[1].state, views[1].note = "failed", "data/x.hdf5: no such file"
+    view.draw(views)
+    first, second = screen.getvalue().split("\x1b[", 1)
+    assert first.startswith("2 jobs: 0 running, 0 done, 0 failed\n")
+    lines = first.count("\n")
+    assert second.startswith(f"{lines}F\x1b[J2 jobs: 1 running, 0 done, 1 failed")
+    assert "running on node-2" in second and "10/20" in second
+    assert "data/x.hdf5: no such file" in second
