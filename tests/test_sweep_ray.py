@@ -193,3 +193,21 @@ def test_live_view_redraws_in_place_on_a_terminal(tmp_path):
     assert second.startswith(f"{lines}F\x1b[J2 jobs: 1 running, 0 done, 1 failed")
     assert "running on node-2" in second and "10/20" in second
     assert "data/x.hdf5: no such file" in second
+
+
+@pytest.mark.slow
+def test_failed_jobs_are_listed_with_their_error_and_the_sweep_exits_non_zero(tmp_path):
+    pytest.importorskip("ray")
+    spec = write_spec(tmp_path / "s.toml", tmp_path / "nope.hdf5", resources="[resources]")
+    done = subprocess.run(
+        [sys.executable, "-m", "mcep.cli", "sweep", str(spec), "--ray", "--ray-cpus", "2"],
+        capture_output=True,
+        text=True,
+        env=env_with_this_tree(),
+        timeout=240,
+    )
+    assert done.returncode == 1, done.stderr
+    for name in ("alpha_target=2.5", "alpha_target=5"):
+        assert f"({name}) failed: {tmp_path / 'nope.hdf5'}: no such file" in done.stderr
+    assert "2 of 2 job(s) failed" in done.stderr
+    assert "retries 0" in done.stdout  # an error of the job itself is not retried
