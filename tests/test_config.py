@@ -4,8 +4,6 @@ recorded, re-creation from a record, old records still readable."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -25,13 +23,12 @@ def run_cli(args, capsys):
 
 
 @pytest.mark.parametrize("algo", list(entries()))
-def test_help_shows_only_the_algorithms_own_flags_in_under_100_lines(algo):
-    text = subprocess.run(
-        [sys.executable, "-m", "mcep.cli", "train", algo, "--help"],
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
+def test_help_shows_only_the_algorithms_own_flags_in_under_100_lines(algo, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "80")  # the width of a plain terminal
+    with pytest.raises(SystemExit) as done:
+        main(["train", algo, "--help"])
+    assert done.value.code == 0
+    text = capsys.readouterr().out
     assert len(text.splitlines()) <= 100
     own = flag_names(entries()[algo].config)
     for other, e in entries().items():

@@ -42,9 +42,8 @@ class RunOptions:
     keep_checkpoints: int = 2
     """How many of the latest checkpoints to keep (one is written at every evaluation)."""
     q_bound: float | None = None
-    """Divergence guard: a seed whose critic's mean Q leaves [-q_bound, q_bound] (or any of
-    whose losses is not finite) is marked diverged and stops being recorded. Default: 10 x
-    max|r| / (1 - discount), r after reward scaling (recorded); 0: only non-finite values."""
+    """A seed whose mean Q leaves +-q_bound (or a loss not finite) is diverged (default: 10 x
+    max|r| / (1 - discount), recorded; 0: no bound)."""
     progress: bool = True
     """Show a progress bar."""
 
