@@ -130,7 +130,7 @@ def test_a_killed_worker_is_retried_and_its_job_ends_identical(hopper_random, tm
         env=env_with_this_tree(),
     )
     try:
-        deadline = time.monotonic() + 150
+        deadline = time.monotonic() + 420  # a busy 2-core machine: Ray, imports, compiles
         while time.monotonic() < deadline and sweep.poll() is None:
             found = ckpt.list_checkpoints(run0 / "checkpoints")
             if found and status.is_file():
@@ -142,7 +142,7 @@ def test_a_killed_worker_is_retried_and_its_job_ends_identical(hopper_random, tm
         assert json.loads((run0 / ".claim").read_text())["pid"] == first["pid"]
         assert found[-1][0] < 300, "job 0 finished before it could be killed"
         os.kill(first["pid"], signal.SIGKILL)
-        printed, _ = sweep.communicate(timeout=180)
+        printed, _ = sweep.communicate(timeout=420)
     finally:
         if sweep.poll() is None:
             sweep.kill()
