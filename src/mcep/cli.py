@@ -22,6 +22,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
         "train an algorithm (td3bc, awac, dql, ...), plain or with MCEP",
     ),
     ("evaluate",): ("mcep.evaluate", "main", "evaluate the latest checkpoint of a run"),
+    ("export",): ("mcep.export", "main", "one deployed policy of a run as an ONNX model"),
     ("demo",): ("mcep.demo", "main", "make a small dataset, train TD3BC-MCEP, print scores"),
     ("bench",): ("mcep.bench", "main", "measure update throughput at the paper's sizes"),
     ("sweep",): ("mcep.sweep", "main", "a grid of training runs from a TOML file, here or on Ray"),

@@ -84,8 +84,9 @@ def checkpoint_template(agent, spec, seeds) -> dict:
     }
 
 
-def load_latest(run_dir: Path):
-    """(config, run facts, agent, states, obs_mean, obs_std, step) of the latest checkpoint."""
+def load_latest(run_dir: Path, step: int | None = None):
+    """(config, run facts, agent, states, obs_mean, obs_std, step) of the latest checkpoint,
+    or of the one at ``step``."""
     from mcep import checkpoint as ckpt
     from mcep.algos.base import Spec
     from mcep.registry import build_agent
@@ -98,6 +99,12 @@ def load_latest(run_dir: Path):
         raise UserError(
             f"{run_dir}/checkpoints: no checkpoint yet (one is written at every evaluation)"
         )
+    if step is not None:
+        at = [f for f in found if f[0] == step]
+        if not at:
+            have = ", ".join(str(s) for s, _ in found)
+            raise UserError(f"--step {step}: {run_dir} has no checkpoint there (it has {have})")
+        found = at
     step, path = found[-1]
     agent = build_agent(cfg.algo, cfg.params, warn_stricter=False)  # warned when trained
     spec = Spec(facts["obs_dim"], facts["act_dim"])
