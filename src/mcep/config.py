@@ -12,7 +12,9 @@ from __future__ import annotations
 import dataclasses
 import difflib
 from dataclasses import dataclass, field
-from typing import Annotated, Any, get_type_hints
+from typing import Annotated, Any, Literal, get_type_hints
+
+import tyro
 
 from mcep.errors import UserError
 
@@ -22,7 +24,7 @@ class RunOptions:
     """Run options (every algorithm): data, length, seeds, evaluation, output."""
 
     dataset: str
-    """D4RL HDF5 file, Minari dataset directory, or Minari dataset id."""
+    """D4RL HDF5 file, Minari directory or id."""
     env: str | None = None
     """Gymnasium environment to evaluate in (default: the dataset's own env id; recorded)."""
     steps: int = 1_000_000
@@ -40,12 +42,24 @@ class RunOptions:
     log_every: int = 1000
     """Write a training row (means over the last updates) every this many updates."""
     keep_checkpoints: int = 2
-    """How many of the latest checkpoints to keep (one is written at every evaluation)."""
+    """Latest checkpoints kept (one per eval)."""
     q_bound: float | None = None
-    """A seed whose mean Q leaves +-q_bound (or a loss not finite) is diverged (default: 10 x
-    max|r| / (1 - discount), recorded; 0: no bound)."""
+    """Divergence guard: bound on |mean Q| (default 10 max|r| / (1 - discount); 0: none)."""
     progress: bool = True
     """Show a progress bar."""
+    logger: Annotated[tuple[Literal["tensorboard", "wandb"], ...], tyro.conf.UseAppendAction] = ()
+    """Also log to TensorBoard or W&B."""
+    wandb_project: str = "mcep"
+    """W&B project."""
+    wandb_name: str = ""
+    """W&B run name ("": --out's name)."""
+    wandb_group: str = ""
+    """W&B group ("": none)."""
+
+
+# Where a run's rows are also sent: they change no number, so a resumed run or a sweep job
+# may differ from its record in them.
+LOGGER_FIELDS = ("logger", "wandb_project", "wandb_name", "wandb_group")
 
 
 @dataclass
@@ -58,7 +72,7 @@ class TrainConfig:
 
 
 RUN_FIELDS = tuple(f.name for f in dataclasses.fields(RunOptions))
-NOT_RECORDED_DIFFERENCES = ("steps", "progress", "out", "mcep_version")  # see same_settings
+NOT_RECORDED_DIFFERENCES = ("steps", "progress", "out", "mcep_version", *LOGGER_FIELDS)
 
 
 def _command_type(config_cls: type) -> type:
@@ -176,6 +190,11 @@ def validate(cfg: TrainConfig) -> None:
         bad = [v for v in values if not v > 0]
         if bad:
             raise UserError(f"{flag} {bad[0]:g}: constraint strengths must be positive")
+    for name in run.logger:
+        if name not in ("tensorboard", "wandb"):
+            raise UserError(f"--logger {name}: expected tensorboard or wandb")
+    if len(set(run.logger)) != len(run.logger):
+        raise UserError(f"--logger {' '.join(run.logger)}: each logger once")
     top = getattr(cfg.params, "top_fraction", None)
     if top is not None and not 0.0 < top <= 1.0:
         raise UserError(f"--top-fraction must be in (0, 1], got {top}")
@@ -258,8 +277,8 @@ def from_json(d: dict, where: str = "config") -> TrainConfig:
 
 def same_settings(old: dict, new: dict) -> list[str]:
     """Keys whose values differ between two records, except those that may change between
-    segments of one run (steps, progress, out, version) and values ``new`` leaves to the code
-    (None: resolved when the run starts, e.g. env)."""
+    segments of one run (steps, progress, out, version, loggers) and values ``new`` leaves to
+    the code (None: resolved when the run starts, e.g. env)."""
     keys = sorted(set(old) | set(new))
     return [
         k
@@ -338,7 +357,10 @@ def flags_of(cfg: TrainConfig) -> list[str]:
         if key == "progress" or (value == ref.get(key) and key not in ("dataset", "out")):
             continue
         name = "--" + key.replace("_", "-")
-        if isinstance(value, bool):
+        if key == "logger":  # one flag per logger (tyro's append action)
+            for logger in value:
+                args += [name, logger]
+        elif isinstance(value, bool):
             args.append(name if value else "--no-" + key.replace("_", "-"))
         elif isinstance(value, (list, tuple)):
             args += [name, *(format(v) for v in value)]

@@ -21,6 +21,7 @@ import numpy as np
 from mcep.config import TrainConfig
 from mcep.engine import make_chunk_fn, prepare_data, schedule
 from mcep.errors import UserError
+from mcep.loggers import LoggedMetrics, check_available, make_loggers
 from mcep.policy_eval import (
     Q_PROBE_STREAM,
     evaluate_states,
@@ -296,6 +297,7 @@ def train(
     from mcep.rundir import RunClaim
 
     run = Run(cfg)  # every check that needs no file of the run: nothing is written before
+    check_available(run.cfg.run.logger)
     existed = run.out.exists()
     try:
         with RunClaim(run.out, force=force):
@@ -314,10 +316,7 @@ def _remove_if_empty(directory: Path) -> None:
 
 
 def _train_claimed(run: Run, resume: bool, progress: bool | None) -> Path:
-    import jax
-
     from mcep import checkpoint as ckpt
-    from mcep.envs.scores import normalized_score
 
     cfg, opts = run.cfg, run.cfg.run  # resolved
     out, agent = run.out, run.agent
@@ -349,7 +348,25 @@ def _train_claimed(run: Run, resume: bool, progress: bool | None) -> Path:
             log.truncate_after(-1)
     guard = DivergenceGuard(run.seeds, opts.q_bound, meta.get("diverged"))
     write_record(out, cfg, run.facts())
+    loggers = make_loggers(cfg, out, run.seeds, start)
+    if not loggers:
+        return _train_loop(run, log, states, window, guard, start, progress)
+    names = [f"{agent.base.strength_name}_{s:g}" for s in agent.eval_strengths]
+    logged = LoggedMetrics(log, loggers, names, start)
+    try:
+        return _train_loop(run, logged, states, window, guard, start, progress)
+    finally:
+        logged.close()
 
+
+def _train_loop(run: Run, log, states, window, guard, start: int, progress: bool | None) -> Path:
+    import jax
+
+    from mcep import checkpoint as ckpt
+    from mcep.envs.scores import normalized_score
+
+    opts = run.cfg.run
+    out, agent = run.out, run.agent
     data = tuple(jax.device_put(a) for a in run.prepared.arrays)
     unit = math.gcd(opts.log_every, opts.eval_every)
     chunk_fn = make_chunk_fn(agent, opts.batch_size, unit)
