@@ -113,6 +113,11 @@ def score_summary(rows: list[dict]) -> list[dict]:
                 "reference_scores": mine[0].get("reference_scores"),
                 "env_id": mine[0].get("env_id"),
                 "diverged": sorted(gone),
+                # each seed's own value, for aggregates over (dataset, seed) (mcep.aggregate)
+                "per_seed": {
+                    "last": {r["seed"]: r[key] for r in mine if r["step"] == last_step},
+                    "best": dict(zip(seeds, best, strict=True)),
+                },
             }
         )
     return out
@@ -231,13 +236,14 @@ def _run_facts(run: Path) -> tuple[str, str, list[dict]]:
 
 
 def compare_runs(
-    runs: Sequence[Path], which: str = "last"
+    runs: Sequence[Path], which: str = "last", per_seed: dict | None = None
 ) -> tuple[list[str], list[list[str]], str]:
     """(header, rows, notes) of a datasets x policies table of ``which`` (last/best) scores.
 
     A column is one algorithm's policy: ``td3bc`` for a plain run, ``td3bc-mcep target`` and
     ``td3bc-mcep eval (alpha=10)`` for the slots of an MCEP run. The last row averages each
-    column over the datasets it has a value for (and says over how many).
+    column over the datasets it has a value for (and says over how many). ``per_seed``, if
+    given, is filled with ``{(dataset, column): {seed: score}}``.
     """
     from mcep.errors import UserError
 
@@ -266,6 +272,8 @@ def compare_runs(
             if (label, col) in cells:
                 raise UserError(f"{run}: a second run of {col} on {label}; give one run each")
             cells[(label, col)] = s[which]
+            if per_seed is not None:
+                per_seed[(label, col)] = s["per_seed"][which]
             metrics.add(s["metric"])
         s0 = summary[0]
         notes.append(
@@ -302,7 +310,9 @@ def compare_runs(
 @dataclass
 class TableConfig:
     """Compare several training runs in one datasets x algorithms table (as the paper's
-    Table 1): mean +- standard error over seeds of each policy's last (or best) score."""
+    Table 1): mean +- standard error over seeds of each policy's last (or best) score; then,
+    with rliable, each policy's IQM over every (dataset, seed) score with a stratified-bootstrap
+    95% interval, and the probability that each evaluation policy improves on its target."""
 
     runs: Annotated[tuple[str, ...], tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
     """Run directories written by mcep train (one per dataset and algorithm)."""
@@ -310,14 +320,59 @@ class TableConfig:
     """last: each seed's final evaluation (what the paper reports); best: each seed's best."""
     out: str | None = None
     """Also write the table, its notes and the command that made it to this markdown file."""
+    json: bool = False
+    """Print one JSON object (cells, aggregates) instead of the markdown table."""
+    plot: str | None = None
+    """Also draw rliable's interval plot (IQM, 95% CI) and performance profile to this PNG."""
+    reps: int = 5000
+    """Bootstrap resamples of the 95% intervals."""
+    bootstrap_seed: int = 0
+    """Seed of the bootstrap (the same seed, the same intervals)."""
 
 
 def table_main(argv: list[str]) -> int:
-    """``mcep table RUN...``: one comparison table over runs."""
+    """``mcep table RUN...``: one comparison table over runs, and its aggregates."""
+    import json
+
+    from mcep.aggregate import aggregates, aggregates_markdown, have_rliable, plot_aggregates
+    from mcep.errors import UserError
+
     cfg = tyro.cli(TableConfig, args=argv, prog="mcep table")
-    header, rows, notes = compare_runs([Path(r) for r in cfg.runs], cfg.which)
+    if cfg.reps < 1:
+        raise UserError(f"--reps must be positive, got {cfg.reps}")
+    per_seed: dict = {}
+    header, rows, notes = compare_runs([Path(r) for r in cfg.runs], cfg.which, per_seed)
+    datasets, columns = [r[0] for r in rows[:-1]], header[1:]
+    what = "normalised score" if "normalised score" in notes.split("\n", 1)[0] else "score"
+    agg = None
+    if have_rliable():
+        agg = aggregates(per_seed, datasets, columns, cfg.reps, cfg.bootstrap_seed)
+    elif cfg.plot or cfg.json:
+        aggregates(per_seed, datasets, columns)  # the error that names the missing package
     text = markdown_table(header, rows) + "\n\n" + notes
-    print(text, end="")
+    text += "\n" + (
+        aggregates_markdown(agg, what)
+        if agg
+        else "IQM and probability of improvement: install rliable (pip install 'mcep[rliable]').\n"
+    )
+    if cfg.json:
+        record = {
+            "which": cfg.which,
+            "datasets": datasets,
+            "policies": columns,
+            "cells": [
+                {"dataset": d, "policy": c, "mean": m, "stderr": se,
+                 "seeds": {str(k): v for k, v in sorted(per_seed[(d, c)].items())}}
+                for d in datasets for c in columns if (d, c) in per_seed
+                for m, se in [mean_stderr(list(per_seed[(d, c)].values()))]
+            ],
+            **agg,
+        }  # fmt: skip
+        print(json.dumps(record, indent=2))
+    else:
+        print(text, end="")
     if cfg.out:
         write_made_by(cfg.out, "Scores", "mcep table", argv, text)
+    if cfg.plot:
+        plot_aggregates(per_seed, datasets, columns, agg, cfg.plot, what)
     return 0
