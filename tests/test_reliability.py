@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
@@ -237,8 +238,10 @@ def test_kill_9_during_data_make_leaves_no_half_written_dataset(tmp_path):
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         # Under its final name a dataset is whole or absent; temp files start with ".".
-        if out.exists():
-            assert len(load_dataset(str(out))) == 20000
+        if out.exists():  # every one of its 20000 rows (the transition view drops the last)
+            with h5py.File(out) as f:
+                assert f["observations"].shape[0] == 20000
+            assert len(load_dataset(str(out))) >= 19999
         assert all(p.name.startswith(".") for p in out.parent.iterdir() if p != out)
 
 
