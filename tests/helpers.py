@@ -72,3 +72,17 @@ def train_config(algo: str, dataset, **settings):
     from mcep.config import from_json
 
     return from_json({"algo": algo, "dataset": str(dataset), **settings})
+
+
+def assert_recorded(run_dir, cfg, env_id: str = "Hopper-v5", act_dim: int = 3) -> None:
+    """The run's config.json is ``cfg`` resolved, with the divergence bound the data gave."""
+    import dataclasses
+
+    from mcep.config import resolve
+    from mcep.rundir import load_run_config
+
+    recorded = load_run_config(run_dir)
+    assert recorded.run.q_bound > 0  # the divergence bound, resolved from the data
+    expected = resolve(cfg, env_id, act_dim)
+    run = dataclasses.replace(expected.run, q_bound=recorded.run.q_bound)
+    assert recorded == dataclasses.replace(expected, run=run)

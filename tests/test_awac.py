@@ -3,7 +3,6 @@ test_plugin_identity.py)."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import jax
@@ -235,11 +234,9 @@ def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
 
 @pytest.mark.slow
 def test_awac_mcep_trains_and_evaluates(hopper_random, tmp_path, capsys):
-    from helpers import train_config
+    from helpers import assert_recorded, train_config
 
     from mcep.cli import main
-    from mcep.config import resolve
-    from mcep.rundir import load_run_config
     from mcep.train import train
 
     common = dict(
@@ -256,12 +253,7 @@ def test_awac_mcep_trains_and_evaluates(hopper_random, tmp_path, capsys):
         "awac-mcep", hopper_random, out=str(tmp_path / "mcep"), lambda_eval=[0.3, 0.6], **common
     )
     mcep = train(cfg)
-    recorded = load_run_config(mcep)
-    assert recorded.run.q_bound > 0  # the divergence bound, resolved from the data
-    expected = resolve(cfg, "Hopper-v5", act_dim=3)
-    assert recorded == dataclasses.replace(
-        expected, run=dataclasses.replace(expected.run, q_bound=recorded.run.q_bound)
-    )
+    assert_recorded(mcep, cfg)
 
     b = checkpoint_arrays(mcep)
     evals = [k for k in b if ".eval_actors" in k and "Dense" in k]

@@ -4,7 +4,6 @@ test_plugin_identity.py)."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from dataclasses import replace
@@ -239,8 +238,6 @@ def test_critic_loss_ema_schedule_and_target_update(algo_state):
 
 @pytest.mark.parametrize("selection", ["argmax", "softmax", "sample"])
 def test_action_selection(algo_state, selection):
-    from dataclasses import replace
-
     _, state = algo_state
     algo = bind(make_dql(replace(CFG, eval_selection=selection, eval_candidates=7)), SPEC)
     params = algo.deploy_params(state, state.actor)
@@ -294,11 +291,9 @@ def checkpoint_arrays(run_dir) -> dict[str, np.ndarray]:
 
 @pytest.mark.slow
 def test_dql_mcep_trains_and_evaluates(hopper_random, tmp_path, capsys):
-    from helpers import train_config
+    from helpers import assert_recorded, train_config
 
     from mcep.cli import main
-    from mcep.config import resolve
-    from mcep.rundir import load_run_config
     from mcep.train import train
 
     common = dict(
@@ -319,12 +314,7 @@ def test_dql_mcep_trains_and_evaluates(hopper_random, tmp_path, capsys):
         "dql-mcep", hopper_random, out=str(tmp_path / "mcep"), eta_eval=[2.5, 5.0], **common
     )
     mcep = train(cfg)
-    recorded = load_run_config(mcep)
-    assert recorded.run.q_bound > 0  # the divergence bound, resolved from the data
-    expected = resolve(cfg, "Hopper-v5", act_dim=3)
-    assert recorded == dataclasses.replace(
-        expected, run=dataclasses.replace(expected.run, q_bound=recorded.run.q_bound)
-    )
+    assert_recorded(mcep, cfg)
 
     b = checkpoint_arrays(mcep)
     ema = [k for k in b if ".base" in k and ".actor_ema" in k]

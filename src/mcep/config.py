@@ -162,9 +162,8 @@ def strength_fields(algo: str) -> list[str]:
 
 
 def validate(cfg: TrainConfig) -> None:
-    """Values no run can use: a one-line error naming the flag."""
-    from mcep.registry import entry
-
+    """Values no run can use: a one-line error naming the flag (an unknown algorithm too, by
+    way of strength_fields)."""
     run = cfg.run
     if not run.dataset:
         raise UserError("--dataset is required (a D4RL .hdf5 file, Minari directory or id)")
@@ -198,7 +197,6 @@ def validate(cfg: TrainConfig) -> None:
     top = getattr(cfg.params, "top_fraction", None)
     if top is not None and not 0.0 < top <= 1.0:
         raise UserError(f"--top-fraction must be in (0, 1], got {top}")
-    entry(cfg.algo)  # an unknown name (from a file) is refused here
 
 
 def resolve(cfg: TrainConfig, env_id: str, act_dim: int) -> TrainConfig:
@@ -275,7 +273,7 @@ def from_json(d: dict, where: str = "config") -> TrainConfig:
     return cfg
 
 
-def same_settings(old: dict, new: dict) -> list[str]:
+def differing_settings(old: dict, new: dict) -> list[str]:
     """Keys whose values differ between two records, except those that may change between
     segments of one run (steps, progress, out, version, loggers) and values ``new`` leaves to
     the code (None: resolved when the run starts, e.g. env)."""
@@ -334,12 +332,11 @@ def from_legacy_json(d: dict) -> TrainConfig:
         values["decay_steps"] = d.get("steps")  # the old registry used the run's --steps
     seeds = d.get("seeds") or [d.get("seed", 0)]
     run = {k: d[k] for k in RUN_FIELDS if k in d and k != "seeds"}
-    cfg = TrainConfig(
+    return TrainConfig(
         algo,
         RunOptions(**_typed(RunOptions, {**run, "seeds": seeds})),
         config_cls(**_typed(config_cls, values)),
     )
-    return cfg
 
 
 def flags_of(cfg: TrainConfig) -> list[str]:

@@ -96,7 +96,7 @@ def build_agent(name: str, params: Any, warn_stricter: bool = True) -> Agent:
         raise TypeError(f"{name} takes a {e.config.__name__}, got {type(params).__name__}")
     base = e.build(params)
     strengths = tuple(getattr(params, e.eval_field)) if e.eval_field else ()
+    # A resolved config always names the lr; make_actor_optimizer keeps the base's schedule and
+    # clip (IQL's decay, DQL's clip), so at the base's own lr it is the base's optimiser.
     lr = getattr(params, "eval_actor_lr", None)
-    if lr == getattr(params, "actor_lr", None):
-        lr = None  # the base's own actor optimiser (IQL's decay, DQL's clip included)
     return with_mcep(base, strengths, eval_actor_lr=lr, name=name, warn_stricter=warn_stricter)

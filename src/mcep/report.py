@@ -196,19 +196,26 @@ class ReportConfig:
     """Where to write summary.md and curves.png (default: the run directory)."""
 
 
+def write_report(rows: list[dict], out: Path, title: str) -> str:
+    """``out/summary.md`` (the score table, diverged seeds named) and, once there are
+    evaluations, ``out/curves.png``; returns the table's text."""
+    out.mkdir(parents=True, exist_ok=True)
+    text = summary_markdown(score_summary(rows), title)
+    note = diverged_note(rows)
+    if note:
+        text += "\n" + note + "\n"
+    (out / "summary.md").write_text(text)
+    if any("policy" in r for r in rows):
+        plot_curves(rows, out / "curves.png")
+    return text
+
+
 def main(argv: list[str]) -> int:
     """``mcep report RUN_DIR``: score table (markdown) and training curves of a run."""
     cfg = tyro.cli(ReportConfig, args=argv, prog="mcep report")
     run = Path(cfg.run)
-    rows = read_metrics(run / "metrics.jsonl")
     out = Path(cfg.out) if cfg.out else run
-    out.mkdir(parents=True, exist_ok=True)
-    text = summary_markdown(score_summary(rows), f"{run.name}")
-    if diverged_note(rows):
-        text += "\n" + diverged_note(rows) + "\n"
-    (out / "summary.md").write_text(text)
-    if any("policy" in r for r in rows):
-        plot_curves(rows, out / "curves.png")
+    text = write_report(read_metrics(run / "metrics.jsonl"), out, run.name)
     print(text)
     print(f"wrote {out / 'summary.md'} and {out / 'curves.png'}")
     return 0

@@ -32,22 +32,11 @@ def run_directories(root: Path) -> list[Path]:
 def regenerate(root: Path) -> list[Path]:
     from mcep.collect.recipes import write_results_table
     from mcep.experiments.table1 import write_all
-    from mcep.report import (
-        diverged_note,
-        plot_curves,
-        read_metrics,
-        score_summary,
-        summary_markdown,
-    )
+    from mcep.report import read_metrics, write_report
 
     written = []
     for run in run_directories(root):
-        rows = read_metrics(run / "metrics.jsonl")
-        text = summary_markdown(score_summary(rows), run.name)
-        if diverged_note(rows):
-            text += "\n" + diverged_note(rows) + "\n"
-        (run / "summary.md").write_text(text)
-        plot_curves(rows, run / "curves.png")
+        write_report(read_metrics(run / "metrics.jsonl"), run, run.name)
         written += [run / "summary.md", run / "curves.png"]
     if list((root / "datasets").glob("*-v5.json")):
         written.append(write_results_table(root / "datasets"))

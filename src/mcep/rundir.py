@@ -48,10 +48,7 @@ def read_facts(directory: Path) -> dict:
     path = Path(directory) / "run.json"
     if not path.is_file():
         raise UserError(f"{directory}: no run.json; was it written by mcep train?")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise UserError(f"{path}: not valid JSON ({err})") from None
+    return read_json(path)
 
 
 def load_run_config(directory: str | Path) -> TrainConfig:

@@ -229,14 +229,16 @@ def job_status(job: Job) -> tuple[str, int]:
 
 def _check_same_config(job: Job) -> None:
     """A job directory from an earlier sweep file must have the same settings (but steps)."""
-    from mcep.config import same_settings, to_json
+    from mcep.config import differing_settings, to_json
     from mcep.rundir import load_run_config
 
     path = Path(job.config.run.out)
     if not (path / "config.json").is_file():
         return
     old, new = to_json(load_run_config(path)), to_json(job.config)
-    for key in same_settings(old, new):
+    differing = differing_settings(old, new)
+    if differing:
+        key = differing[0]
         raise UserError(
             f"{path}/config.json: {key} is {old.get(key)!r} but the sweep file now says "
             f"{new.get(key)!r}; move that directory away or change the sweep's out"

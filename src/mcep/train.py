@@ -53,6 +53,7 @@ class Run:
         from mcep.data import load_dataset
         from mcep.envs import env_family, make_env
         from mcep.envs.scores import reference_scores
+        from mcep.registry import build_agent
 
         validate(cfg)
         opts = cfg.run
@@ -75,8 +76,6 @@ class Run:
                 f"{self.dataset.act_dim}-dimensional but {self.env_id} expects {obs_dim}/{act_dim}"
             )
         self.cfg = cfg = resolve(cfg, self.env_id, act_dim)
-        from mcep.registry import build_agent
-
         self.agent = build_agent(cfg.algo, cfg.params)
         self.prepared = prepare_data(
             self.dataset,
@@ -362,7 +361,6 @@ def _train_claimed(run: Run, resume: bool, progress: bool | None) -> Path:
 def _train_loop(run: Run, log, states, window, guard, start: int, progress: bool | None) -> Path:
     import jax
 
-    from mcep import checkpoint as ckpt
     from mcep.envs.scores import normalized_score
 
     opts = run.cfg.run
@@ -388,14 +386,14 @@ def _train_loop(run: Run, log, states, window, guard, start: int, progress: bool
     )
     postfix: dict[str, str] = {}
     prev = start
+    last_saved = start or None  # the newest checkpoint on disk (resumed from it, or none yet)
     for boundary in schedule(start, opts.steps, opts.log_every, opts.eval_every):
         if len(guard.diverged) == len(run.seeds):
             break  # nothing healthy left to train
         states, metrics = chunk_fn(states, run.seed_keys, np.int32(prev), np.int32(boundary), data)
         length = boundary - prev
         metrics = jax.tree.map(np.asarray, metrics)
-        latest = ckpt.list_checkpoints(run.ckpt_dir)
-        log.write(guard.check(metrics, prev, length, latest[-1][0] if latest else None))
+        log.write(guard.check(metrics, prev, length, last_saved))
         due = np.asarray(agent.base.policy_update_due(np.arange(prev, boundary)), bool)
         window.add(metrics, length, due)
         if boundary % opts.log_every == 0 or boundary == opts.steps:
@@ -415,6 +413,7 @@ def _train_loop(run: Run, log, states, window, guard, start: int, progress: bool
                     postfix[key] = f"{val:.1f}" if val is not None else f"{r['return_mean']:.0f}"
             bar.set_postfix(postfix)
             save_checkpoint(run, states, boundary, window, guard)
+            last_saved = boundary
     bar.close()
     if guard.diverged:
         raise Diverged(guard.message(out))

@@ -111,14 +111,34 @@ def policy_sample_critic_loss(
     return critic_loss
 
 
-def make_awac(cfg: AWACConfig) -> Algorithm:
-    lambda_target = cfg.lambda_target
-    actor_opt = optax.adam(cfg.actor_lr)
-    critic_opt = optax.adam(cfg.critic_lr)
+class PolicySampleParts(NamedTuple):
+    """The pieces AWAC and CRR build alike: Adam for actor and twin critics, a tanh-Gaussian
+    policy, and the critic loss that bootstraps from one policy sample."""
+
+    actor_opt: optax.GradientTransformation
+    critic_opt: optax.GradientTransformation
+    critic_net: CriticEnsemble
+    policy: TanhGaussianPolicy
+    critic_loss: Callable[..., tuple[jax.Array, Metrics]]
+
+
+def policy_sample_parts(cfg) -> PolicySampleParts:
+    """``cfg``: any config with actor_lr, critic_lr, hidden and discount (AWAC's, CRR's)."""
     critic_net = CriticEnsemble(cfg.hidden, num=2)
     policy = TanhGaussianPolicy(cfg.hidden)
+    return PolicySampleParts(
+        optax.adam(cfg.actor_lr),
+        optax.adam(cfg.critic_lr),
+        critic_net,
+        policy,
+        policy_sample_critic_loss(critic_net, policy, cfg.discount),
+    )
+
+
+def make_awac(cfg: AWACConfig) -> Algorithm:
+    lambda_target = cfg.lambda_target
+    actor_opt, critic_opt, critic_net, policy, critic_loss = policy_sample_parts(cfg)
     dist, init_actor = policy.dist, policy.init
-    critic_loss = policy_sample_critic_loss(critic_net, policy, cfg.discount)
 
     def init(key: jax.Array, spec: Spec) -> AWACState:
         fields = init_actor_critic(key, spec, init_actor, critic_net, actor_opt, critic_opt)

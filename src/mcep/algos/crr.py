@@ -36,8 +36,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mcep.algos.actors import TanhGaussianPolicy
-from mcep.algos.awac import advantage_weights, policy_sample_critic_loss
+from mcep.algos.awac import advantage_weights, policy_sample_parts
 from mcep.algos.base import (
     Algorithm,
     Batch,
@@ -48,7 +47,7 @@ from mcep.algos.base import (
     init_actor_critic,
     soft_update,
 )
-from mcep.nets import CriticEnsemble, tanh_gaussian_log_prob, tanh_gaussian_samples
+from mcep.nets import tanh_gaussian_log_prob, tanh_gaussian_samples
 
 
 @dataclass(frozen=True)
@@ -97,13 +96,9 @@ class CRRState(NamedTuple):
 
 def make_crr(cfg: CRRConfig) -> Algorithm:
     beta_target = cfg.beta_target
-    actor_opt = optax.adam(cfg.actor_lr)
-    critic_opt = optax.adam(cfg.critic_lr)
-    critic_net = CriticEnsemble(cfg.hidden, num=2)
-    policy = TanhGaussianPolicy(cfg.hidden)
+    # AWAC's parts, its critic loss included: the same TD target and error (module docstring).
+    actor_opt, critic_opt, critic_net, policy, critic_loss = policy_sample_parts(cfg)
     dist, init_actor = policy.dist, policy.init
-    # AWAC's critic loss: the same TD target and error (see the module docstring).
-    critic_loss = policy_sample_critic_loss(critic_net, policy, cfg.discount)
 
     def init(key: jax.Array, spec: Spec) -> CRRState:
         fields = init_actor_critic(key, spec, init_actor, critic_net, actor_opt, critic_opt)

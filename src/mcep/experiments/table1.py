@@ -160,20 +160,26 @@ def load_inference(root: Path) -> list[dict]:
     return rows
 
 
-def inference_table(records: list[dict]) -> str:
+METHODS = ("none", "argmax", "softmax")
+
+
+def inference_groups(records: list[dict]) -> dict[tuple, list[float]]:
+    """(dataset, policy, strength, selection method) -> the seeds' normalised scores."""
     groups: dict = defaultdict(list)
     for r in records:
         method = (r.get("selection") or {}).get("method", "none")
         groups[(r["dataset"], r["policy"], r["strength"], method)].append(r["normalized_score"])
+    return dict(groups)
+
+
+def inference_table(records: list[dict]) -> str:
+    groups = inference_groups(records)
     keys = sorted({k[:3] for k in groups})
     rows = [
         [d, f"{role} {s:g}", *(cell(groups.get((d, role, s, m), [])) for m in METHODS)]
         for d, role, s in keys
     ]
     return markdown_table(["dataset", "policy", *METHODS], rows)
-
-
-METHODS = ("none", "argmax", "softmax")
 
 
 def first_legend(axes, **kw) -> None:
@@ -338,10 +344,7 @@ def claims(fams: dict, inference: list[dict]) -> str:
     if not inference:
         lines.append("Not run yet (protocol 3).")
     else:
-        groups: dict = defaultdict(list)
-        for r in inference:
-            method = (r.get("selection") or {}).get("method", "none")
-            groups[(r["dataset"], r["policy"], r["strength"], method)].append(r["normalized_score"])
+        groups = inference_groups(inference)
         for d, role, s in sorted({k[:3] for k in groups}):
             base = groups.get((d, role, s, "none"), [])
             for method in ("argmax", "softmax"):
