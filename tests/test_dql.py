@@ -17,6 +17,7 @@ from helpers import bind, mlp_forward, synthetic_arrays
 from mcep.algos.base import Batch, Spec
 from mcep.algos.dql import (
     DQLConfig,
+    conditioned_noise_net,
     grad_norm_for,
     make_dql,
     make_schedule,
@@ -24,7 +25,6 @@ from mcep.algos.dql import (
     reverse_sample,
     vp_beta_schedule,
 )
-from mcep.nets import DiffusionNoiseNet
 
 SPEC = Spec(obs_dim=3, act_dim=2)
 HIDDEN, T_DIM, T = (8,), 4, 5
@@ -88,10 +88,6 @@ def chain_np(params, obs, noise):
     return np.clip(x, -1, 1)
 
 
-def eps_apply(params, x, t, obs):
-    return DiffusionNoiseNet(HIDDEN, T_DIM).apply(params, x, t, obs)
-
-
 @pytest.fixture(scope="module")
 def algo_state():
     algo = make_dql(replace(CFG, eta_target=1.0))
@@ -123,25 +119,27 @@ def test_epsilon_loss_matches_hand_computation(algo_state):
     ac = schedule_np()["ac"][t][:, None]
     x_t = np.sqrt(ac) * act + np.sqrt(1 - ac) * noise
     expected = ((noise_net_np(state.actor, x_t, t, obs) - noise) ** 2).mean()
-    got = epsilon_loss(
-        eps_apply,
-        state.actor,
-        make_schedule(T),
-        batch.observations,
-        batch.actions,
-        jnp.asarray(t),
-        jnp.asarray(noise),
-    )
+    eps = conditioned_noise_net(state.actor, batch.observations, T)
+    got = epsilon_loss(eps, make_schedule(T), batch.actions, jnp.asarray(t), jnp.asarray(noise))
     assert float(got) == pytest.approx(expected, rel=1e-5)
+    # one step for every row (a Python int, as the chain calls it) is the same net
+    np.testing.assert_allclose(
+        eps(jnp.asarray(x_t, jnp.float32), 3),
+        noise_net_np(state.actor, x_t, np.full(len(t), 3), obs),
+        rtol=1e-5,
+        atol=1e-6,
+    )
 
 
 def test_reverse_chain_matches_hand_computation_and_stays_in_bounds(algo_state):
     _, state = algo_state
     obs = tiny_batch().observations
     noise = jax.random.normal(jax.random.PRNGKey(4), (T + 1, obs.shape[0], SPEC.act_dim))
-    a = reverse_sample(eps_apply, state.actor, make_schedule(T), obs, noise)
+    eps = conditioned_noise_net(state.actor, obs, T)
+    a = reverse_sample(eps, make_schedule(T), noise)
     np.testing.assert_allclose(a, chain_np(state.actor, np.asarray(obs), noise), atol=1e-5)
-    wild = reverse_sample(eps_apply, state.actor, make_schedule(T), obs * 1e3, noise * 1e3)
+    wild_eps = conditioned_noise_net(state.actor, obs * 1e3, T)
+    wild = reverse_sample(wild_eps, make_schedule(T), noise * 1e3)
     assert np.abs(np.asarray(wild)).max() <= 1.0
 
 
@@ -336,3 +334,45 @@ def test_dql_mcep_trains_and_evaluates(hopper_random, tmp_path, capsys):
     assert main(["evaluate", str(mcep), "--episodes", "2", "--json"]) == 0
     got = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert {(g["seed"], g["policy"], g["strength"]) for g in got} == final
+
+
+# ----------------------------------------------------------------------------------------------
+# the fast formulation (issue 16) against the one it replaced
+
+
+def test_update_equals_the_recorded_formulation_to_rounding():
+    """Losses, every gradient of one DQL-MCEP update (critic, target policy, both evaluation
+    policies) and the deployed actions equal those of the formulation before the speed work
+    (tests/golden/record_dql.py: Flax modules, jax.nn.mish, the chain as a scan, Q through the
+    ensemble), recorded on the same fixed inputs."""
+    from golden import record_dql as rec
+
+    want = np.load(rec.OUT)
+    algo, state, batch, key = rec.inputs()
+    new, metrics, caught = rec.caught_update(algo, state, batch, key)
+    got = {f"metric/{k}": np.asarray(v) for k, v in metrics.items()}
+    for name, loss, grads in caught:
+        got[f"loss/{name}"], got[f"grad/{name}"] = np.asarray(loss), rec.flat(grads)
+    for k, (loss, grads) in enumerate(rec.eval_gradients(algo, state, new, batch, key)):
+        got[f"loss/eval{k}"], got[f"grad/eval{k}"] = np.asarray(loss), rec.flat(grads)
+    assert sorted(got) == sorted(k for k in want.files if not k.startswith(("act/", "sample/")))
+    for name, value in got.items():
+        scale = max(1.0, float(np.abs(want[name]).max()))
+        np.testing.assert_allclose(value, want[name], rtol=0, atol=1e-5 * scale, err_msg=name)
+    target = algo.base.deploy_params(state.base, algo.base.target_actor(state.base))
+    obs, act_key = batch.observations[:8], jax.random.PRNGKey(3)
+    for name, fn in (("act", algo.base.act), ("sample", algo.base.sample)):
+        out = np.asarray(jax.jit(fn)(target, obs, act_key))
+        np.testing.assert_allclose(out, want[f"{name}/target"], atol=1e-5, err_msg=name)
+
+
+def test_closed_form_mish_equals_the_composed_one():
+    from mcep.nets import mish
+
+    x = jnp.concatenate([jnp.linspace(-60.0, 60.0, 20001), jnp.array([-1e4, 0.0, 20.0, 1e4])])
+    np.testing.assert_allclose(mish(x), jax.nn.mish(x), rtol=1e-6, atol=1e-7)
+    slope = jax.vmap(jax.grad(mish))(x)
+    np.testing.assert_allclose(slope, jax.vmap(jax.grad(jax.nn.mish))(x), rtol=0, atol=1e-5)
+    # by hand: mish'(0) = tanh(log 2) = 0.6, and mish'(x) -> 1 far right, -> 0 far left
+    assert float(jax.grad(mish)(0.0)) == pytest.approx(0.6, abs=1e-7)
+    assert float(slope[-1]) == 1.0 and float(slope[0]) == pytest.approx(0.0, abs=1e-20)

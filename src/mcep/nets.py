@@ -185,6 +185,36 @@ def tanh_gaussian_samples(
 # uses Mish everywhere, so these layers reproduce both.
 
 
+def _mish_parts(x: jax.Array):
+    # tanh(softplus(x)) = ((1 + e^x)^2 - 1) / ((1 + e^x)^2 + 1) = n / (n + 2), n = e^x (e^x + 2).
+    # e^x is capped at x = 20, where n / (n + 2) is already 1 in float32, so nothing overflows.
+    e = jnp.exp(jnp.minimum(x, 20.0))
+    n = e * (e + 2.0)
+    inv = 1.0 / (n + 2.0)
+    return e, n * inv, inv
+
+
+@jax.custom_jvp
+def mish(x: jax.Array) -> jax.Array:
+    """Mish, x * tanh(softplus(x)), in closed form with its own derivative.
+
+    The same values as ``jax.nn.mish`` to float32 rounding, in a third fewer operations, and a
+    derivative that reuses them (autodiff of the composed form goes through softplus and tanh
+    again); Mish is about a third of a Diffusion-QL update.
+    """
+    return x * _mish_parts(x)[1]
+
+
+@mish.defjvp
+def _mish_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    e, t, inv = _mish_parts(x)
+    # d/dx x tanh(sp(x)) = tanh(sp) + x (1 - tanh(sp)^2) sigmoid(x), and
+    # (1 - t^2) sigmoid(x) = 4 (n + 1) / (n + 2)^2 * e / (1 + e) = 4 e (e + 1) / (n + 2)^2.
+    slope = jnp.where(x > 20.0, 1.0, t + 4.0 * x * e * (e + 1.0) * inv * inv)
+    return x * t, slope * dx
+
+
 class TorchDense(nn.Module):
     """Dense layer with PyTorch's default init: kernel and bias ~ U(+-1/sqrt(fan_in))."""
 
@@ -212,7 +242,7 @@ class TorchMLP(nn.Module):
     """TorchDense layers with Mish between them (none after the last unless asked)."""
 
     features: Sequence[int]
-    activation: Callable[[jax.Array], jax.Array] = jax.nn.mish
+    activation: Callable[[jax.Array], jax.Array] = mish
     activate_final: bool = False
 
     @nn.compact

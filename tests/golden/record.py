@@ -4,6 +4,11 @@ Run once, before a refactor that must change no number:
 
     .venv/bin/python tests/golden/record.py
 
+or, after a change that is meant to move one algorithm's numbers (to rounding, say) and has
+been shown to by its own test, re-record that one in today's command form:
+
+    .venv/bin/python tests/golden/record.py dql-mcep
+
 Each algorithm trains 40 updates on the suite's 3000-row random Hopper-v5 file (two seeds,
 vectorised; two evaluation strengths for X-mcep) and its ``metrics.jsonl`` is stored as
 ``tests/golden/<name>.jsonl`` beside the exact command that wrote it.
@@ -39,23 +44,61 @@ COMMON = [
 ]  # fmt: skip
 
 
-def main() -> int:
+# The same runs in today's form, `mcep train NAME` with that algorithm's own flags (what
+# tests/test_golden.py runs, and what a re-recording uses).
+TODAY_COMMON = [
+    "--steps", "40", "--seeds", "0", "1", "--log-every", "20", "--eval-every", "40",
+    "--eval-episodes", "1", "--batch-size", "32", "--no-progress", "--hidden", "16", "16",
+]  # fmt: skip
+TODAY_FLAGS: dict[str, list[str]] = {
+    "td3bc-mcep": ["--alpha-eval", "5", "10"],
+    "awac-mcep": ["--lambda-eval", "0.3", "0.6"],
+    "dql-mcep": ["--eta-eval", "2", "4"],
+    "iql-mcep": ["--beta-eval", "5", "10"],
+    "eql-mcep": ["--beta-eval", "5", "10"],
+    "crr-mcep": ["--beta-eval", "0.3", "0.6"],
+    "cql": [],
+    "bc": [],
+    "bc-10": ["--top-fraction", "0.2"],
+}
+
+
+def today_argv(name: str, data: str) -> list[str]:
+    return ["train", name, "--dataset", data, *TODAY_COMMON, *TODAY_FLAGS[name]]
+
+
+def recorded_name(header: dict) -> str:
+    """The algorithm a golden file's header says it ran: `mcep train --algo NAME ...` (the
+    first recordings) or `mcep train NAME ...` (re-recordings)."""
+    argv = header["recorded_with"]
+    return argv[3] if argv[2] == "--algo" else argv[2]
+
+
+def main(names: list[str]) -> int:
     from helpers import write_random_d4rl
 
     from mcep.cli import main as mcep
 
+    unknown = sorted(set(names) - set(RUNS))
+    if unknown:
+        print(f"record.py: unknown run(s) {unknown}; known: {sorted(RUNS)}", file=sys.stderr)
+        return 2
     with tempfile.TemporaryDirectory() as tmp:
         data = write_random_d4rl(Path(tmp) / "hopper-random.hdf5")
-        for name, flags in RUNS.items():
+        for name in names or RUNS:
             out = Path(tmp) / name
-            argv = ["train", "--algo", name, "--dataset", str(data), *COMMON, *flags]
+            if names:
+                argv = today_argv(name, str(data))
+            else:
+                argv = ["train", "--algo", name, "--dataset", str(data), *COMMON, *RUNS[name]]
             assert mcep([*argv, "--out", str(out)]) == 0, name
             rows = (out / "metrics.jsonl").read_text()
-            header = json.dumps({"recorded_with": ["mcep", *argv[:4], "DATA", *argv[5:]]})
+            shown = ["mcep", *(("DATA" if a == str(data) else a) for a in argv)]
+            header = json.dumps({"recorded_with": shown})
             (HERE / f"{name}.jsonl").write_text(header + "\n" + rows)
             print(name, len(rows.splitlines()), "rows")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(sys.argv[1:]))

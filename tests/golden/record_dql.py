@@ -8,8 +8,8 @@ speed work of issue 16):
 
 Every gradient that one update of ``dql-mcep`` takes (the critic's, the target policy's and
 both evaluation policies') is caught where it is taken, by wrapping ``gradient_step`` in the
-modules that call it; so the recording reads only the public update, whatever the
-implementation inside looks like. The update runs unjitted, so the wrappers see values.
+module that calls it, and returned from the jitted update beside its results; so the
+recording reads only the public update, whatever the implementation inside looks like.
 """
 
 from __future__ import annotations
@@ -62,22 +62,28 @@ def caught_update(algo, state, batch, key, step: int = 1005):
 
     from mcep.algos import base, dql
 
-    caught = []
+    names = []
     original = base.gradient_step
 
-    def catching(loss_fn, params, optimizer, opt_state, *args):
-        grads, info = jax.grad(loss_fn, has_aux=True)(params, *args)
-        name = "critic_loss" if "critic_loss" in info else "actor_loss"
-        caught.append((name, info[name], grads))
-        return original(loss_fn, params, optimizer, opt_state, *args)
+    def run(state, batch, key):
+        caught = []
 
-    dql.gradient_step = catching
-    try:
-        with jax.disable_jit():
+        def catching(loss_fn, params, optimizer, opt_state, *args):
+            grads, info = jax.grad(loss_fn, has_aux=True)(params, *args)
+            name = "critic_loss" if "critic_loss" in info else "actor_loss"
+            names.append(name)
+            caught.append((info[name], grads))
+            return original(loss_fn, params, optimizer, opt_state, *args)
+
+        dql.gradient_step = catching
+        try:
             new, metrics = algo.update(state, batch, key, jnp.int32(step))
-    finally:
-        dql.gradient_step = original
-    return new, metrics, caught
+        finally:
+            dql.gradient_step = original
+        return new, metrics, caught  # the caught values leave the trace as outputs
+
+    new, metrics, caught = jax.jit(run)(state, batch, key)
+    return new, metrics, [(n, loss, g) for n, (loss, g) in zip(names, caught, strict=True)]
 
 
 def eval_gradients(algo, state, new_state, batch, key) -> list:
@@ -92,7 +98,7 @@ def eval_gradients(algo, state, new_state, batch, key) -> list:
     out = []
     for k, strength in enumerate(algo.eval_strengths):
         actor = jax.tree.map(lambda x, k=k: x[k], state.eval_actors)
-        grads, info = jax.grad(algo.base.policy_loss, has_aux=True)(
+        grads, info = jax.jit(jax.grad(algo.base.policy_loss, has_aux=True))(
             actor, new_state.base, batch, keys[k], strength
         )
         out.append((info["actor_loss"], grads))

@@ -27,7 +27,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mcep.algos.actors import SpecBound
 from mcep.algos.base import (
     Algorithm,
     Batch,
@@ -39,7 +38,13 @@ from mcep.algos.base import (
     init_actor_critic,
     soft_update,
 )
-from mcep.nets import DiffusionNoiseNet, MishCriticEnsemble
+from mcep.nets import (
+    MISH_CRITICS,
+    DiffusionNoiseNet,
+    MishCriticEnsemble,
+    mish,
+    sinusoidal_embedding,
+)
 
 MAX_ACTION = 1.0  # the loop's action range (D4RL locomotion)
 
@@ -188,9 +193,6 @@ def make_schedule(timesteps: int, beta_min: float = 0.1, beta_max: float = 10.0)
     return Schedule(*(jnp.asarray(a, jnp.float32) for a in arrays))
 
 
-NoiseFn = Callable[[Params, jax.Array, jax.Array, jax.Array], jax.Array]  # (p, x_t, t, s) -> eps
-
-
 def q_sample(sched: Schedule, x0: jax.Array, t: jax.Array, noise: jax.Array) -> jax.Array:
     """x_t = sqrt(abar_t) x_0 + sqrt(1 - abar_t) noise."""
     return (
@@ -199,47 +201,110 @@ def q_sample(sched: Schedule, x0: jax.Array, t: jax.Array, noise: jax.Array) -> 
     )
 
 
+# ---------------------------------------------------------------------------------------------
+# the networks as plain functions of their Flax parameter trees (mcep.nets builds and inits
+# them; checkpoints keep that layout). Written out, the update can share what repeats: the
+# noise net's first layer is [x_t, time features, s] @ W + b, so its observation part
+# s @ W_s + b is the same on all six passes of a policy loss (the BC pass and the five chain
+# steps) and its time part has only T distinct values; both are computed once per loss.
+
+
+def _dense(layer: Params, x: jax.Array) -> jax.Array:
+    return x @ layer["kernel"] + layer["bias"]
+
+
+def _in_order(layers: Params) -> list[Params]:
+    """A TorchMLP's layers {"TorchDense_0": ..., "TorchDense_1": ...} in order."""
+    return [layers[k] for k in sorted(layers, key=lambda k: int(k.rsplit("_", 1)[1]))]
+
+
+def _mlp(layers: list[Params], x: jax.Array) -> jax.Array:
+    """Dense layers with Mish between them (none after the last), as nets.TorchMLP."""
+    for k, layer in enumerate(layers):
+        x = _dense(layer, x)
+        if k + 1 < len(layers):
+            x = mish(x)
+    return x
+
+
+EpsFn = Callable[[jax.Array, "int | jax.Array"], jax.Array]  # (x_t, t) -> predicted noise
+
+
+def conditioned_noise_net(params: Params, obs: jax.Array, timesteps: int) -> EpsFn:
+    """eps(x_t, t) of a nets.DiffusionNoiseNet for the states ``obs``, t a Python int (one
+    step for every row) or a (B,) array of steps in [0, timesteps).
+
+    The same function as the module, with the first layer's observation and time parts
+    computed here once for every call of the returned function.
+    """
+    p = params["params"]
+    first, *rest = _in_order(p["mid"])
+    time_layers = _in_order(p["time_mlp"])
+    act_dim, t_dim = p["final"]["bias"].shape[-1], time_layers[-1]["bias"].shape[-1]
+    w = first["kernel"]
+    w_x, w_t, w_s = w[:act_dim], w[act_dim : act_dim + t_dim], w[act_dim + t_dim :]
+    temb = _mlp(time_layers, sinusoidal_embedding(jnp.arange(timesteps), t_dim))  # (T, t_dim)
+    by_step = temb @ w_t  # (T, H)
+    by_obs = obs @ w_s + first["bias"]  # (B, H)
+
+    def eps(x: jax.Array, t) -> jax.Array:
+        h = mish(x @ w_x + by_obs + by_step[t])
+        for layer in rest:
+            h = mish(_dense(layer, h))
+        return _dense(p["final"], h)
+
+    return eps
+
+
+def critic_member(layers: list[Params], obs: jax.Array, actions: jax.Array) -> jax.Array:
+    """Q(s, a) of one nets.MishCritic, (B,)."""
+    return _mlp(layers, jnp.concatenate([obs, actions], axis=-1))[..., 0]
+
+
+def critic_members(critic_params: Params) -> list[Params]:
+    """The layers of a nets.MishCriticEnsemble, each with the critics on a leading axis."""
+    return _in_order(critic_params["params"][MISH_CRITICS]["TorchMLP_0"])
+
+
+def critic_values(critic_params: Params, obs: jax.Array, actions: jax.Array) -> jax.Array:
+    """Q_i(s, a) of both critics of a nets.MishCriticEnsemble, (2, B)."""
+    return jax.vmap(critic_member, in_axes=(0, None, None))(
+        critic_members(critic_params), obs, actions
+    )
+
+
 def epsilon_loss(
-    eps_fn: NoiseFn,
-    params: Params,
+    eps: EpsFn,
     sched: Schedule,
-    obs: jax.Array,
     actions: jax.Array,
     t: jax.Array,
     noise: jax.Array,
 ) -> jax.Array:
     """The behaviour-cloning term: mean ||noise - eps_theta(x_t, t, s)||^2, x_t = q_sample."""
-    pred = eps_fn(params, q_sample(sched, actions, t, noise), t, obs)
+    pred = eps(q_sample(sched, actions, t, noise), t)
     return jnp.mean((pred - noise) ** 2)
 
 
 def reverse_sample(
-    eps_fn: NoiseFn,
-    params: Params,
-    sched: Schedule,
-    obs: jax.Array,
-    noise: jax.Array,
-    max_action: float = MAX_ACTION,
+    eps: EpsFn, sched: Schedule, noise: jax.Array, max_action: float = MAX_ACTION
 ) -> jax.Array:
-    """a ~ pi(.|s) by the full reverse chain x_T -> x_0; differentiable in params.
+    """a ~ pi(.|s) by the full reverse chain x_T -> x_0; differentiable in the net's params.
 
     ``noise`` (T + 1, B, act_dim) holds standard normals: noise[0] is x_T, noise[i + 1] the
     noise added on the step from i (none on the last step, i = 0).
     """
-    n_steps = sched.betas.shape[0]
-    batch = obs.shape[0]
-
-    # A scan, not a Python loop: the noise network is traced once, which keeps compile times
-    # of the (vmapped, differentiated) chain low.
-    def step(x, i):
-        eps = eps_fn(params, x, jnp.full((batch,), i, jnp.int32), obs)
-        x0 = sched.sqrt_recip_alphas_cumprod[i] * x - sched.sqrt_recipm1_alphas_cumprod[i] * eps
+    # Unrolled (T = 5). Differentiated through, a scan of the same steps was measured at ~32 ms
+    # per actor step against ~25 ms unrolled (the scan's backward pass stacks each step's
+    # residuals and XLA cannot fuse across its iterations); the price is a longer compile.
+    x = noise[0]
+    for i in range(sched.betas.shape[0] - 1, -1, -1):
+        x0 = sched.sqrt_recip_alphas_cumprod[i] * x - sched.sqrt_recipm1_alphas_cumprod[i] * eps(
+            x, i
+        )
         x0 = jnp.clip(x0, -max_action, max_action)
-        mean = sched.posterior_mean_coef1[i] * x0 + sched.posterior_mean_coef2[i] * x
-        std = jnp.where(i > 0, jnp.exp(0.5 * sched.posterior_log_variance[i]), 0.0)
-        return mean + std * noise[i + 1], None
-
-    x, _ = jax.lax.scan(step, noise[0], jnp.arange(n_steps - 1, -1, -1))
+        x = sched.posterior_mean_coef1[i] * x0 + sched.posterior_mean_coef2[i] * x
+        if i > 0:
+            x = x + jnp.exp(0.5 * sched.posterior_log_variance[i]) * noise[i + 1]
     return jnp.clip(x, -max_action, max_action)
 
 
@@ -301,19 +366,13 @@ def make_dql(cfg: DQLConfig) -> Algorithm:
     critic_net = MishCriticEnsemble(cfg.hidden, num=2)
     sched = make_schedule(cfg.timesteps, cfg.beta_min, cfg.beta_max)
 
-    def eps_fn(params, x, t, obs):
-        return noise_net.apply(params, x, t, obs)
-
-    # The chain's noise has the action's size, which only init learns.
-    act_dim = SpecBound(lambda spec: spec.act_dim)
-
     def sample(actor_params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
+        act_dim = actor_params["params"]["final"]["bias"].shape[-1]
         # All of the chain's Gaussian noise in one draw: every PRNG call costs compile time.
-        noise = jax.random.normal(key, (cfg.timesteps + 1, obs.shape[0], act_dim.value))
-        return reverse_sample(eps_fn, actor_params, sched, obs, noise)
+        noise = jax.random.normal(key, (cfg.timesteps + 1, obs.shape[0], act_dim))
+        return reverse_sample(conditioned_noise_net(actor_params, obs, cfg.timesteps), sched, noise)
 
     def init_actor(key: jax.Array, spec: Spec) -> Params:
-        act_dim.bind(spec)
         return noise_net.init(
             key,
             jnp.zeros((1, spec.act_dim)),
@@ -327,14 +386,14 @@ def make_dql(cfg: DQLConfig) -> Algorithm:
 
     def critic_loss(critic_params, state: DQLState, batch: Batch, key):
         next_v = next_state_value(
-            lambda o, a: critic_net.apply(state.critic_target, o, a),
+            lambda o, a: critic_values(state.critic_target, o, a),
             lambda o, k: sample(state.actor_ema, o, k),  # only the target policy's EMA
             batch.next_observations,
             key,
             cfg.backup_samples if cfg.max_q_backup else 1,
         )
         target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_v
-        q = critic_net.apply(critic_params, batch.observations, batch.actions)
+        q = critic_values(critic_params, batch.observations, batch.actions)
         # Sum over the two critics of each one's mean squared TD error, as the public code.
         loss = jnp.mean((q - jax.lax.stop_gradient(target)) ** 2, axis=1).sum()
         return loss, {"critic_loss": loss, "q_mean": q[0].mean()}
@@ -343,12 +402,19 @@ def make_dql(cfg: DQLConfig) -> Algorithm:
         z, u = policy_loss_randomness(key, cfg.timesteps, *batch.actions.shape)
         t = jnp.minimum(jnp.floor(u[:-1] * cfg.timesteps), cfg.timesteps - 1).astype(jnp.int32)
         obs = batch.observations
-        bc = epsilon_loss(eps_fn, actor_params, sched, obs, batch.actions, t, z[0])  # eq. 9's C
-        q = critic_net.apply(
-            state.critic, obs, reverse_sample(eps_fn, actor_params, sched, obs, z[1:])
-        )
-        i = (u[-1] < 0.5).astype(jnp.int32)  # which critic's Q is maximised
-        q_loss = -q[i].mean() / jax.lax.stop_gradient(jnp.abs(q[1 - i]).mean())
+        eps = conditioned_noise_net(actor_params, obs, cfg.timesteps)
+        bc = epsilon_loss(eps, sched, batch.actions, t, z[0])  # eq. 9's C
+        a_pi = reverse_sample(eps, sched, z[1:])
+        # Critic i's Q is maximised and the other's |Q| normalises it. Each is evaluated alone
+        # (its parameters picked by the traced index), so the gradient runs through critic i
+        # only; through the ensemble, the other critic would be differentiated too, with a
+        # zero cotangent.
+        i = (u[-1] < 0.5).astype(jnp.int32)
+        members = critic_members(state.critic)
+        q_i = critic_member(jax.tree.map(lambda w: w[i], members), obs, a_pi)
+        other = jax.tree.map(lambda w: w[1 - i], members)
+        q_other = critic_member(other, obs, jax.lax.stop_gradient(a_pi))
+        q_loss = -q_i.mean() / jax.lax.stop_gradient(jnp.abs(q_other).mean())
         loss = bc + strength * q_loss
         return loss, {"actor_loss": loss, "bc_loss": bc, "q_loss": q_loss}
 
@@ -388,7 +454,7 @@ def make_dql(cfg: DQLConfig) -> Algorithm:
         k_sample, k_pick = jax.random.split(key)
         obs_rep = jnp.repeat(obs, n, axis=0)
         candidates = sample(params["actor"], obs_rep, k_sample)
-        q = critic_net.apply(params["critic"], obs_rep, candidates).min(axis=0).reshape(batch, n)
+        q = critic_values(params["critic"], obs_rep, candidates).min(axis=0).reshape(batch, n)
         if cfg.eval_selection == "argmax":
             idx = jnp.argmax(q, axis=-1)
         else:
@@ -414,7 +480,7 @@ def make_dql(cfg: DQLConfig) -> Algorithm:
         uses_state_normalization=cfg.normalize_states,
         # The target critics, as the public code's own selection in ``act`` uses them.
         critic_params=lambda state: state.critic_target,
-        q_value=lambda critic, obs, actions: critic_net.apply(critic, obs, actions).min(axis=0),
+        q_value=lambda critic, obs, actions: critic_values(critic, obs, actions).min(axis=0),
         # One raw draw of the reverse chain, without ``act``'s own Q-based pick.
         sample=lambda params, obs, key: sample(params["actor"], obs, key),
         config=cfg,
