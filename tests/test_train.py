@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mcep.cli import main
@@ -209,3 +211,17 @@ def test_bench_prints_one_json_line():
     result = json.loads(line)
     assert result["algo"] == "td3bc-mcep" and result["num_eval_policies"] == 1
     assert result["updates_per_s"] > 0 and result["compile_s"] > 0
+    assert result["compile_cached_s"] > 0  # the same program again, from the cache it wrote
+
+
+def test_bench_compiles_into_its_own_cache_and_restores_the_settings(tmp_path):
+    import jax
+
+    from mcep.bench import fresh_compile_cache
+
+    before = jax.config.jax_compilation_cache_dir
+    with fresh_compile_cache() as folder:
+        jax.jit(lambda x: x * 3.0 + 1.0).lower(np.float32(2.0)).compile()
+        written = list(Path(folder).iterdir())
+    assert written  # the program went into the bench's own, empty cache
+    assert not Path(folder).exists() and jax.config.jax_compilation_cache_dir == before

@@ -1,13 +1,17 @@
 """``mcep bench``: update throughput of an algorithm at the paper's sizes, as one JSON line.
 
 Batch 256, (256, 256) networks, 17-d observations, 6-d actions, 1M synthetic transitions held
-on the device, updates in compiled chunks exactly as ``mcep train`` runs them.
+on the device, updates in compiled chunks exactly as ``mcep train`` runs them. Two compile
+times: ``compile_s`` from an empty compilation cache (what a first run pays) and
+``compile_cached_s`` of the same program from the cache that compile wrote (a later run).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import tempfile
 import time
 from dataclasses import dataclass
 
@@ -64,8 +68,6 @@ def measure(agent, cfg: BenchConfig) -> dict:
     from mcep.algos.base import Spec
     from mcep.engine import make_chunk_fn
 
-    # compile_s must be a real compile, not a hit in the on-disk cache.
-    jax.config.update("jax_enable_compilation_cache", False)
     spec = Spec(cfg.obs_dim, cfg.act_dim)
     data = tuple(
         jax.device_put(a) for a in synthetic_data(cfg.transitions, spec.obs_dim, spec.act_dim)
@@ -73,9 +75,18 @@ def measure(agent, cfg: BenchConfig) -> dict:
     keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in range(cfg.seeds)])
     states = jax.jit(jax.vmap(agent.init, in_axes=(0, None)), static_argnums=1)(keys, spec)
     fn = make_chunk_fn(agent, cfg.batch_size, cfg.chunk)
-    t0 = time.perf_counter()
-    compiled = fn.lower(states, keys, np.int32(0), np.int32(cfg.chunk), data).compile()
-    compile_s = time.perf_counter() - t0
+    args = (states, keys, np.int32(0), np.int32(cfg.chunk), data)
+    with fresh_compile_cache():
+        # Cold: the cache is empty, so this is XLA's whole compile (plus writing the entry).
+        t0 = time.perf_counter()
+        compiled = fn.lower(*args).compile()
+        compile_s = time.perf_counter() - t0
+        # Cached: what a second run of the same shapes pays (mcep train keeps such a cache in
+        # ~/.cache/mcep/xla): tracing, lowering and the read of that entry.
+        jax.clear_caches()
+        t0 = time.perf_counter()
+        fn.lower(*args).compile()
+        compile_cached_s = time.perf_counter() - t0
     states, m = compiled(states, keys, np.int32(0), np.int32(cfg.chunk), data)
     jax.block_until_ready(m)
     n_chunks = max(1, -(-cfg.steps // cfg.chunk))
@@ -89,6 +100,7 @@ def measure(agent, cfg: BenchConfig) -> dict:
         "algo": agent.name,
         "updates_per_s": n_chunks * cfg.chunk * cfg.seeds / elapsed,
         "compile_s": compile_s,
+        "compile_cached_s": compile_cached_s,
         "seeds": cfg.seeds,
         "num_eval_policies": agent.num_eval,
         "batch_size": cfg.batch_size,
@@ -97,6 +109,33 @@ def measure(agent, cfg: BenchConfig) -> dict:
         "threads": cfg.threads,
         "cores": sorted(os.sched_getaffinity(0)),
     }
+
+
+@contextlib.contextmanager
+def fresh_compile_cache():
+    """JAX's persistent compilation cache in an empty temporary folder, every program cached
+    however fast it compiled; the user's cache is neither read nor written, and the previous
+    settings come back afterwards."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    names = (
+        "jax_enable_compilation_cache",
+        "jax_compilation_cache_dir",
+        "jax_persistent_cache_min_compile_time_secs",
+        "jax_persistent_cache_min_entry_size_bytes",
+    )
+    before = {n: getattr(jax.config, n) for n in names}
+    with tempfile.TemporaryDirectory(prefix="mcep-bench-xla-") as tmp:
+        for name, value in zip(names, (True, tmp, 0.0, 0), strict=True):
+            jax.config.update(name, value)
+        cc.reset_cache()  # the cache latches its folder at its first use in a process
+        try:
+            yield tmp
+        finally:
+            for name, value in before.items():
+                jax.config.update(name, value)
+            cc.reset_cache()
 
 
 def build(cfg: BenchConfig):
