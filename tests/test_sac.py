@@ -157,3 +157,23 @@ def test_resume_after_sigkill_is_exact(tmp_path):
     for p in sorted((ref / "policies").glob("*.npz")):
         assert p.read_bytes() == (run / "policies" / p.name).read_bytes()
     assert read_rows(ref, 900)["actions"].tobytes() == read_rows(run, 900)["actions"].tobytes()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "case, interrupted",
+    [("hopper", False), ("hopper", True), ("hopper-ring", False), ("hopper-ring", True)],
+)
+def test_collection_equals_recorded(tmp_path, case, interrupted):
+    # the online loop leaves the very bytes that the loop before the collection-speed work
+    # left (tests/golden/sac_record.py): final state, replay rows, policy snapshots,
+    # checkpoint and progress rows, also when killed mid-run and resumed
+    from golden.sac_record import FIXTURE, machine, run_case
+
+    recorded = json.loads(FIXTURE.read_text())
+    if recorded["versions"] != machine():
+        pytest.skip(f"digests recorded with {recorded['versions']}, here {machine()}")
+    digest = run_case(case, tmp_path / case, interrupted=interrupted)
+    expected = recorded["cases"][case]
+    assert sorted(digest) == sorted(expected)
+    assert [k for k in expected if digest[k] != expected[k]] == []
