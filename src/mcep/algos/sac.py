@@ -3,9 +3,10 @@
 Read top to bottom: config, networks, losses, the compiled update. Everything here is pure;
 the online loop (env steps, replay buffer, checkpoints) lives in ``mcep.collect``.
 
-The update is fused with the next action: ``update_and_act(state, batch, obs)`` takes one
-gradient step and then samples the action for ``obs`` with the *updated* actor, so the online
-loop pays one compiled call per environment step.
+Each environment step of the online loop takes one gradient step (``update``) and then samples
+the next action with the *updated* actor (``act``). They are two compiled calls so that the
+loop can start the update before it steps the environment and only then ask for the action
+(``mcep.collect.sac_run``); ``update_and_act`` is the two in one call, with the same numbers.
 """
 
 from __future__ import annotations
@@ -251,20 +252,45 @@ def update(sac: SAC, state: SACState, batch: dict) -> tuple[SACState, dict]:
     return new_state, {**info, **a_info, "alpha": jnp.exp(log_alpha)}
 
 
+def act(sac: SAC, actor_params, key: jax.Array, obs: jax.Array):
+    """A stochastic action for ``obs`` (1-D); returns ``(next key, action, log_prob)``."""
+    key, k_act = jax.random.split(key)
+    action, logp = sample_action(sac, actor_params, obs[None], k_act)
+    return key, action[0], logp[0]
+
+
 def update_and_act(sac: SAC, state: SACState, batch: dict, obs: jax.Array):
     """One update, then a stochastic action for ``obs`` (1-D) from the updated actor.
 
     Returns ``(state, action, log_prob, metrics)``.
     """
     state, info = update(sac, state, batch)
-    key, k_act = jax.random.split(state.key)
-    act, logp = sample_action(sac, state.actor, obs[None], k_act)
-    return state._replace(key=key), act[0], logp[0], info
+    key, action, logp = act(sac, state.actor, state.key, obs)
+    return state._replace(key=key), action, logp, info
 
 
 def compile_update_and_act(sac: SAC):
     """``update_and_act`` jitted, with the state donated (updated in place)."""
     return jax.jit(partial(update_and_act, sac), donate_argnums=(0,))
+
+
+def compile_update(sac: SAC):
+    """``update`` jitted, with the state donated (updated in place)."""
+    return jax.jit(partial(update, sac), donate_argnums=(0,))
+
+
+def compile_act(sac: SAC):
+    """``act`` jitted: ``(actor_params, key, obs) -> (next key, [*action, log_prob])``.
+
+    The action and its log-density come back as one array, so the loop reads one array from
+    the device per step instead of two.
+    """
+
+    def act_packed(actor_params, key, obs):
+        key, action, logp = act(sac, actor_params, key, obs)
+        return key, jnp.concatenate([action, logp[None]])
+
+    return jax.jit(act_packed)
 
 
 # ---------------------------------------------------------------- numpy policy
