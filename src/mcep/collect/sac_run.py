@@ -137,8 +137,19 @@ class Buffer:
             self.pending[k].append(row[k])
         self.total += 1
 
-    def sample(self, rng: np.random.Generator, batch_size: int) -> dict[str, np.ndarray]:
-        idx = rng.integers(0, min(self.total, self.capacity), size=batch_size)
+    def sample_indices(
+        self, rng: np.random.Generator, batch_size: int, ahead: int = 0
+    ) -> np.ndarray:
+        """Uniform batch indices into the ring as it will be once ``ahead`` more rows are added
+        (the same draw from ``rng`` as sampling after those adds)."""
+        return rng.integers(0, min(self.total + ahead, self.capacity), size=batch_size)
+
+    def holds_next_slot(self, idx: np.ndarray) -> bool:
+        """Whether ``idx`` reads the slot that the next :meth:`add` writes."""
+        return bool((idx == self.total % self.capacity).any())
+
+    def gather(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        """The batch at ``idx`` (fresh arrays: JAX may read them after this returns)."""
         return {k: v[idx] for k, v in self.ring.items()}
 
     def flush(self, directory: Path) -> None:
@@ -257,6 +268,12 @@ def _check_config(cfg: CollectConfig) -> None:
         )
 
 
+def _on_host(act_out) -> tuple[np.ndarray, np.float32]:
+    """``[*action, log_prob]`` on the device -> ``(action, log_prob)`` on the host."""
+    out = np.asarray(act_out)
+    return out[:-1], out[-1]
+
+
 def train_sac(cfg: CollectConfig, stop_at: int | None = None) -> dict[str, Any]:
     """Run (or resume) SAC until ``cfg.steps``; return a summary. ``stop_at`` stops early
     at that step without a final save (used by tests to simulate a kill)."""
@@ -285,14 +302,17 @@ def train_sac(cfg: CollectConfig, stop_at: int | None = None) -> dict[str, Any]:
     uniform_logp = np.float32(-np.sum(np.log(high - low)))
 
     sac = S.make_sac(cfg.sac, obs_dim, low, high)
-    update_and_act = S.compile_update_and_act(sac)
+    update, act = S.compile_update(sac), S.compile_act(sac)
     state = S.init(sac, jax.random.PRNGKey(cfg.seed))
     buffer = Buffer(cfg.buffer_size, obs_dim, act_dim)
     act_rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 1]))
     batch_rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 2]))
     t, episode, returns = 0, 0, []
+    # the next step's action and its log-density: on the host (pending, pending_logp) or,
+    # right after an update, still on the device as one array [*action, log_prob] (act_out)
     pending = np.zeros(act_dim, np.float32)
-    logp_dev = None
+    pending_logp = None
+    act_out = None
 
     ckpt = _find_checkpoint(run)
     if ckpt is not None:
@@ -302,7 +322,7 @@ def train_sac(cfg: CollectConfig, stop_at: int | None = None) -> dict[str, Any]:
         batch_rng.bit_generator.state = meta["batch_rng"]
         t, episode, returns = meta["step"], meta["episode"], meta["returns"]
         pending = np.load(ckpt / "pending_action.npy")
-        logp_dev = None if meta["pending_logp"] is None else np.float32(meta["pending_logp"])
+        pending_logp = None if meta["pending_logp"] is None else np.float32(meta["pending_logp"])
         buffer.load(run / "buffer", t)
         _truncate_progress(run / "progress.jsonl", t)
     else:
@@ -340,12 +360,27 @@ def train_sac(cfg: CollectConfig, stop_at: int | None = None) -> dict[str, Any]:
     t0, t_start = time.perf_counter(), t
     stop = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     while t < stop:
+        # One update per step once learning has started, on a batch drawn after this step's
+        # row is added. The draw only needs the row count, so it is made first; when the batch
+        # does not read the slot this step writes (all but ~batch_size/rows of the steps), the
+        # update is dispatched now, before this step's action is even read: XLA queues it
+        # right behind the previous action and computes it on its own threads while this
+        # thread steps the env and stores the row (JAX dispatch is asynchronous). Same draws,
+        # same batches, same computations: only the host's order of work changes.
+        learns = t + 1 >= cfg.start_steps
+        updated = False
+        if learns:
+            idx = buffer.sample_indices(batch_rng, cfg.sac.batch_size, ahead=1)
+            if not buffer.holds_next_slot(idx):
+                state, _ = update(state, buffer.gather(idx))
+                updated = True
         if t < cfg.start_steps:
             action = act_rng.uniform(low, high).astype(np.float32)
             logp = uniform_logp
         else:
-            action = pending
-            logp = logp_dev
+            if act_out is not None:  # the one device-to-host read of the step
+                (pending, pending_logp), act_out = _on_host(act_out), None
+            action, logp = pending, pending_logp
         qpos, qvel = qpos_qvel()
         next_obs, reward, term, trunc, _ = env.step(action)
         next_obs = np.asarray(next_obs, np.float32)
@@ -374,11 +409,12 @@ def train_sac(cfg: CollectConfig, stop_at: int | None = None) -> dict[str, Any]:
             ep_ret, ep_len = 0.0, 0
         else:
             obs = next_obs
-        if t >= cfg.start_steps:
-            batch = buffer.sample(batch_rng, cfg.sac.batch_size)
-            state, act_dev, logp_arr, _info = update_and_act(state, batch, obs)
-            pending = np.asarray(act_dev)
-            logp_dev = np.float32(logp_arr)
+        if learns:
+            if not updated:  # the batch reads the new row: update only now
+                state, _ = update(state, buffer.gather(idx))
+            # the next action, from the updated actor; read at the next step (or checkpoint)
+            key, act_out = act(state.actor, state.key, obs)
+            state = state._replace(key=key)
         if t % cfg.eval_every == 0 or t == cfg.steps:
             arrays = S.actor_arrays(state.actor)
             policy = S.NumpyPolicy(arrays, low, high)
@@ -419,6 +455,8 @@ def train_sac(cfg: CollectConfig, stop_at: int | None = None) -> dict[str, Any]:
                 f"train {line['train_return_recent']}, {sps:.0f} steps/s"
             )
         if done and t >= next_ckpt:
+            if act_out is not None:
+                (pending, pending_logp), act_out = _on_host(act_out), None
             buffer.flush(run / "buffer")
             meta = {
                 "step": t,
@@ -426,7 +464,7 @@ def train_sac(cfg: CollectConfig, stop_at: int | None = None) -> dict[str, Any]:
                 "returns": returns,
                 "act_rng": act_rng.bit_generator.state,
                 "batch_rng": batch_rng.bit_generator.state,
-                "pending_logp": None if logp_dev is None else float(logp_dev),
+                "pending_logp": None if pending_logp is None else float(pending_logp),
                 "time": time.time(),
             }
             _save_checkpoint(run, state, meta, pending)
