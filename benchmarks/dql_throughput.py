@@ -14,6 +14,7 @@ the code before a change), run in a subprocess with that source on PYTHONPATH.
 Rounds alternate between the contenders so machine noise hits all alike; medians are reported.
 
     python benchmarks/dql_throughput.py [--rounds 3] [--steps 200] [--old-src DIR]
+    python benchmarks/dql_throughput.py --summarize OUT.json   # statistics again, same rounds
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -244,7 +246,13 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=100)
     ap.add_argument("--old-src", help="another checkout's src/ to measure beside this one")
     ap.add_argument("--composed-mish", action="store_true", help="also a fused jax.nn.mish run")
+    ap.add_argument("--summarize", help="recompute medians and ratios of a JSON this wrote")
     args = ap.parse_args()
+    if args.summarize:
+        record = json.loads(Path(args.summarize).read_text())
+        record.update(summarize(record["rounds"]))
+        print(json.dumps(record))
+        return
 
     contenders = {
         "fused dql": lambda: measure_fused(args.steps, args.chunk, 0, closed_form_mish),
@@ -266,33 +274,50 @@ def main() -> None:
         for name, fn in contenders.items():
             rounds[name].append(fn())
             print(f"round {r} {name}: {rounds[name][-1]}", file=sys.stderr, flush=True)
-    med = {k: statistics.median(x["updates_per_s"] for x in v) for k, v in rounds.items()}
-    ratios = {
-        "mcep_dql_over_fused": med["mcep dql"] / med["fused dql"],
-        "mcep_dql_mcep_over_fused": med["mcep dql-mcep"] / med["fused dql-mcep"],
-        "dql_mcep_cost_vs_dql": med["mcep dql"] / med["mcep dql-mcep"],
-    }
-    if args.old_src:
-        ratios["dql_speedup_vs_old"] = med["mcep dql"] / med["old dql"]
-        ratios["dql_mcep_speedup_vs_old"] = med["mcep dql-mcep"] / med["old dql-mcep"]
-    if args.composed_mish:
-        ratios["closed_form_mish_speedup_fused"] = med["fused dql"] / med["fused dql, jax.nn.mish"]
-    print(
-        json.dumps(
-            {
-                "updates_per_s_median": med,
-                "ratios": ratios,
-                "rounds": rounds,
-                "steps_per_round": args.steps,
-                "chunk": args.chunk,
-                "sizes": {"batch": BATCH, "hidden": [HID] * 3, "obs_dim": OBS, "act_dim": ACT,
-                          "timesteps": T, "transitions": 1_000_000, "eval_policies": 1},
-                "device": jax.devices()[0].platform,
-                "jax": jax.__version__,
-                "load_average": os.getloadavg(),
-            }
-        )
+    record = summarize(rounds)
+    record.update(
+        steps_per_round=args.steps,
+        chunk=args.chunk,
+        sizes={"batch": BATCH, "hidden": [HID] * 3, "obs_dim": OBS, "act_dim": ACT,
+               "timesteps": T, "transitions": 1_000_000, "eval_policies": 1},
+        device=jax.devices()[0].platform,
+        jax=jax.__version__,
+        load_average=os.getloadavg(),
+        command="python benchmarks/dql_throughput.py " + " ".join(sys.argv[1:]),
     )  # fmt: skip
+    print(json.dumps(record))
+
+
+# ratio name -> (numerator, denominator) contenders
+RATIOS = {
+    "mcep_dql_over_fused": ("mcep dql", "fused dql"),
+    "mcep_dql_mcep_over_fused": ("mcep dql-mcep", "fused dql-mcep"),
+    "dql_mcep_cost_vs_dql": ("mcep dql", "mcep dql-mcep"),
+    "dql_speedup_vs_old": ("mcep dql", "old dql"),
+    "dql_mcep_speedup_vs_old": ("mcep dql-mcep", "old dql-mcep"),
+    "closed_form_mish_speedup_fused": ("fused dql", "fused dql, jax.nn.mish"),
+}
+
+
+def summarize(rounds: dict[str, list[dict]]) -> dict:
+    """Medians per contender, and each ratio as the median of its per-round ratios: the two
+    contenders of one round ran minutes apart, so a load spike moves both less than it moves
+    one contender's median against another's."""
+    med = {k: statistics.median(x["updates_per_s"] for x in v) for k, v in rounds.items()}
+    ratios, per_round = {}, {}
+    for name, (num, den) in RATIOS.items():
+        if num in rounds and den in rounds:
+            per = [
+                a["updates_per_s"] / b["updates_per_s"]
+                for a, b in zip(rounds[num], rounds[den], strict=True)
+            ]
+            ratios[name], per_round[name] = statistics.median(per), per
+    return {
+        "updates_per_s_median": med,
+        "ratios": ratios,
+        "ratios_per_round": per_round,
+        "rounds": rounds,
+    }
 
 
 if __name__ == "__main__":

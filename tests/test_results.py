@@ -63,3 +63,22 @@ def test_results_twice_writes_the_same_bytes(results_tree):
     assert main(["results", "--root", str(root)]) == 0
     again = {p: p.read_bytes() for p in sorted((root / "table1-v5").glob("*.*"))}
     assert first == again and any(p.suffix == ".png" for p in first)
+
+
+def test_bench_tables_are_the_benchmarks_own_medians_and_ratios(tmp_path):
+    from mcep.experiments.bench_tables import write_bench_tables
+
+    record = {
+        "updates_per_s_median": {"fused dql": 20.0, "mcep dql": 19.25},
+        "rounds": {"fused dql": [{"updates_per_s": 20.0}], "mcep dql": [{"updates_per_s": 19.25}]},
+        "ratios": {"mcep_dql_over_fused": 0.9625},
+        "td3bc_over_hand_fused": 1.02,
+        "steps_per_round": 200,
+    }
+    (tmp_path / "x_throughput.json").write_text(json.dumps(record))
+    (tmp_path / "other.json").write_text(json.dumps({"median": 3}))  # not a throughput record
+    (out,) = write_bench_tables(tmp_path)
+    text = out.read_text()
+    assert out.name == "x_throughput.md"
+    assert "| mcep dql | 19.2 | 19.2 |" in text and "| fused dql | 20.0 | 20.0 |" in text
+    assert "| mcep_dql_over_fused | 0.963 |" in text and "| td3bc_over_hand_fused | 1.020 |" in text

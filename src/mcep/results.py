@@ -31,6 +31,7 @@ def run_directories(root: Path) -> list[Path]:
 
 def regenerate(root: Path) -> list[Path]:
     from mcep.collect.recipes import write_results_table
+    from mcep.experiments.bench_tables import write_bench_tables
     from mcep.experiments.table1 import write_all
     from mcep.report import read_metrics, write_report
 
@@ -40,6 +41,8 @@ def regenerate(root: Path) -> list[Path]:
         written += [run / "summary.md", run / "curves.png"]
     if list((root / "datasets").glob("*-v5.json")):
         written.append(write_results_table(root / "datasets"))
+    if (root / "bench").is_dir():
+        written += write_bench_tables(root / "bench")
     if (root / "table1-v5").is_dir():
         written += write_all(root / "table1-v5")
     return written
