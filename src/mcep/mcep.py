@@ -85,10 +85,23 @@ class Agent:
         loss_fn = self.base.eval_policy_loss or self.base.policy_loss
         strengths = jnp.asarray(self.eval_strengths, jnp.float32)
         keys = jax.random.split(jax.random.fold_in(key, EVAL_STREAM), self.num_eval)
+        context = ()
+        if self.base.eval_policy_loss is None and self.base.policy_context is not None:
+            # Out here rather than in the evaluation step's cond: the same computation as the
+            # one in the base update's policy step, which XLA then computes once for both.
+            context = (self.base.policy_context(base_state, batch),)
 
         def one(actor, opt_state, k, strength):
             actor, opt_state, info = gradient_step(
-                loss_fn, actor, self.eval_optimizer, opt_state, base_state, batch, k, strength
+                loss_fn,
+                actor,
+                self.eval_optimizer,
+                opt_state,
+                base_state,
+                batch,
+                k,
+                strength,
+                *context,
             )
             return actor, opt_state, info["actor_loss"]
 

@@ -77,6 +77,12 @@ class Algorithm:
     # ignore the key.
     act: Callable[[Params, jax.Array, jax.Array], jax.Array]
     eval_policy_loss: Callable[..., tuple[jax.Array, Metrics]] | None = None
+    # policy_context(state, batch): the part of ``policy_loss`` that depends on neither the actor
+    # nor the strength (IQL's advantage Q - V, CRR's Q of the data actions), which policy_loss
+    # then takes as a sixth argument instead of computing it. The plug-in computes it once per
+    # update, next to the base's own, for all evaluation policies; only for algorithms whose
+    # policy steps every update (it is computed whether or not a step is due).
+    policy_context: Callable[[State, Batch], Any] | None = None
     # Evaluation policies start from the target policy's initial weights (AWAC's code does).
     eval_init_from_target: bool = False
     uses_state_normalization: bool = False

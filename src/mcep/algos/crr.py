@@ -107,16 +107,21 @@ def make_crr(cfg: CRRConfig) -> Algorithm:
     def min_q(critic_params, obs, actions):
         return critic_net.apply(critic_params, obs, actions).min(axis=0)
 
-    def advantage(mean, log_std, critic_params, batch: Batch, key):
+    def data_q(state: CRRState, batch: Batch) -> jax.Array:
+        """Q(s, a_data): the same for the target and every evaluation policy."""
+        return min_q(state.critic, batch.observations, batch.actions)
+
+    def advantage(mean, log_std, critic_params, batch: Batch, key, q_data):
         """A(s, a_data) = Q(s, a_data) - mean of Q(s, a_j) over m samples a_j ~ pi(s)."""
         samples, _ = tanh_gaussian_samples(mean, log_std, cfg.num_samples, key)
         obs_rep = jnp.broadcast_to(batch.observations, (cfg.num_samples, *batch.observations.shape))
         value = min_q(critic_params, obs_rep, samples).mean(axis=0)
-        return min_q(critic_params, batch.observations, batch.actions) - value
+        return q_data - value
 
-    def policy_loss(actor_params, state: CRRState, batch: Batch, key, strength):
+    def policy_loss(actor_params, state: CRRState, batch: Batch, key, strength, q_data=None):
         mean, log_std = dist(actor_params, batch.observations)
-        adv = advantage(mean, log_std, state.critic, batch, key)
+        q_data = data_q(state, batch) if q_data is None else q_data
+        adv = advantage(mean, log_std, state.critic, batch, key, q_data)
         w = advantage_weights(adv, strength, cfg.max_weight)  # CRR eq. 3, f = exp
         loss = -(w * tanh_gaussian_log_prob(mean, log_std, batch.actions)).mean()
         return loss, {"actor_loss": loss, "weight_mean": w.mean()}
@@ -151,6 +156,7 @@ def make_crr(cfg: CRRConfig) -> Algorithm:
         init_actor=init_actor,
         actor_optimizer=actor_opt,
         policy_loss=policy_loss,
+        policy_context=data_q,
         policy_update_due=every_step,
         target_actor=lambda state: state.actor,
         deploy_params=lambda state, actor: actor,

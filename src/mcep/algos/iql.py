@@ -281,11 +281,15 @@ def make_awr_algorithm(
         loss = td_objective(q - jax.lax.stop_gradient(target)).mean(axis=1).sum()
         return loss, {"critic_loss": loss, "q_mean": q[0].mean()}
 
-    def policy_loss(actor_params, state: IQLState, batch: Batch, key, strength):
-        mean, log_std = dist(actor_params, batch.observations)
+    def advantage(state: IQLState, batch: Batch) -> jax.Array:
+        """A = min_i Q_t,i(s, a) - V(s): the same for the target and every evaluation policy."""
         q = min_target_q(state, batch.observations, batch.actions)
-        v = value_net.apply(state.value, batch.observations)
-        w = awr_weights(q - v, strength, max_weight)
+        return q - value_net.apply(state.value, batch.observations)
+
+    def policy_loss(actor_params, state: IQLState, batch: Batch, key, strength, adv=None):
+        mean, log_std = dist(actor_params, batch.observations)
+        adv = advantage(state, batch) if adv is None else adv
+        w = awr_weights(adv, strength, max_weight)
         loss = -(w * gaussian_log_prob(mean, log_std, batch.actions)).mean()
         return loss, {"actor_loss": loss, "weight_mean": w.mean()}
 
@@ -321,6 +325,7 @@ def make_awr_algorithm(
         actor_optimizer=actor_opt,
         make_actor_optimizer=make_actor_opt,
         policy_loss=policy_loss,
+        policy_context=advantage,
         policy_update_due=every_step,
         target_actor=lambda state: state.actor,
         deploy_params=lambda state, actor: actor,
