@@ -237,6 +237,18 @@ def measure_other_checkout(src: str, algo: str, steps: int, chunk: int) -> dict:
     return {"updates_per_s": out["updates_per_s"], "compile_s": out["compile_s"]}
 
 
+def alternate(contenders: dict, n_rounds: int) -> tuple[dict[str, list[dict]], dict[str, float]]:
+    """Every contender (name -> fn() -> {"updates_per_s": ...}) once per round, in turn, for
+    ``n_rounds`` rounds: (each contender's rounds, its median updates/s)."""
+    rounds: dict[str, list[dict]] = {k: [] for k in contenders}
+    for r in range(n_rounds):
+        for name, fn in contenders.items():
+            rounds[name].append(fn())
+            print(f"round {r} {name}: {rounds[name][-1]}", file=sys.stderr, flush=True)
+    med = {k: statistics.median(x["updates_per_s"] for x in v) for k, v in rounds.items()}
+    return rounds, med
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=3)
@@ -261,12 +273,7 @@ def main() -> None:
             contenders[f"old {algo}"] = lambda a=algo: measure_other_checkout(
                 args.old_src, a, args.steps, args.chunk
             )
-    rounds: dict[str, list[dict]] = {k: [] for k in contenders}
-    for r in range(args.rounds):
-        for name, fn in contenders.items():
-            rounds[name].append(fn())
-            print(f"round {r} {name}: {rounds[name][-1]}", file=sys.stderr, flush=True)
-    med = {k: statistics.median(x["updates_per_s"] for x in v) for k, v in rounds.items()}
+    rounds, med = alternate(contenders, args.rounds)
     ratios = {
         "mcep_dql_over_fused": med["mcep dql"] / med["fused dql"],
         "mcep_dql_mcep_over_fused": med["mcep dql-mcep"] / med["fused dql-mcep"],
