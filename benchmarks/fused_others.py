@@ -7,10 +7,12 @@ same evaluation policy trained against the updated critic from ``fold_in(key, EV
 It is written the fastest way we know on a CPU: the policy samples that only feed stopped
 advantage weights carry no gradient; a value the target and the evaluation policies share
 (IQL's advantage, CRR's Q of the data actions) is computed once per update; CQL's actor runs
-forward on s once for its own loss and the critic's proposals; and, with ``hoist`` (the
-default), every critic evaluation of several action sets at the same observations is one
-call whose observation part of the first layer is computed once (CQL scores 31 action sets
-per state, CRR 5, AWAC 2); the "no hoist" contenders show what that last step alone is worth.
+forward on s once for its own loss and the critic's proposals. Two formulations of the critic
+at several action sets of the same observations (CQL scores 31 per state, CRR 5, AWAC 2) are
+measured: "fused" computes the observation part of the first layer once for all of them
+(fewer FLOPs), "fused, no hoist" runs every set as [s, a] through the whole first layer, as
+mcep does. On this CPU the second is the faster one (results/bench/README.md), so it is the
+yardstick where both are measured.
 
 ``--old-src DIR`` adds, for the algorithms this work changed, another checkout's `mcep bench`
 (e.g. the code before the change), run in a subprocess. ``--check`` instead runs mcep's and
@@ -523,7 +525,7 @@ def flops(algo: str, hoist: bool) -> dict:
 
 
 ALGOS = ("awac", "awac-mcep", "iql", "iql-mcep", "crr", "crr-mcep", "cql")
-NO_HOIST = ("awac", "crr", "cql")  # the algorithms with several action sets per observation
+NO_HOIST = ("awac", "awac-mcep", "crr", "crr-mcep", "cql")  # several action sets per state
 CHANGED = ("iql-mcep", "crr-mcep")  # what --old-src measures: the algorithms this work sped up
 
 
@@ -560,6 +562,7 @@ def main() -> None:
     ratios = {f"mcep_{a}_over_fused": med[f"mcep {a}"] / med[f"fused {a}"] for a in args.algos}
     for a in args.algos:
         if a in NO_HOIST:
+            ratios[f"mcep_{a}_over_fused_no_hoist"] = med[f"mcep {a}"] / med[f"fused {a}, no hoist"]
             ratios[f"fused_{a}_hoist_speedup"] = med[f"fused {a}"] / med[f"fused {a}, no hoist"]
         if f"old {a}" in med:
             ratios[f"mcep_{a}_speedup_vs_old"] = med[f"mcep {a}"] / med[f"old {a}"]
