@@ -59,6 +59,20 @@ def loop_speed(env_id: str, out: Path, start: int, warmup: int, steps: int) -> f
     return steps / (times[cfg.steps] - times[timed_from])
 
 
+def compile_update_and_act(sac):
+    """The old loop's one call per step: an update, then the action from the updated actor
+    (the key advanced as ``mcep.algos.sac.act`` does). Built from ``update`` and
+    ``sample_action``, which both the old and the new code have."""
+
+    def update_and_act(state, batch, obs):
+        state, info = S.update(sac, state, batch)
+        key, k_act = jax.random.split(state.key)
+        action, logp = S.sample_action(sac, state.actor, obs[None], k_act)
+        return state._replace(key=key), action[0], logp[0], info
+
+    return jax.jit(update_and_act, donate_argnums=(0,))
+
+
 def update_speeds(obs_dim: int, act_dim: int, n: int) -> dict[str, float]:
     """The compiled update alone: back to back, and fused with the action read every call."""
     sac = S.make_sac(
@@ -66,7 +80,7 @@ def update_speeds(obs_dim: int, act_dim: int, n: int) -> dict[str, float]:
     )
     state = S.init(sac, jax.random.PRNGKey(0))
     update = jax.jit(partial(S.update, sac), donate_argnums=(0,))
-    fused = S.compile_update_and_act(sac)
+    fused = compile_update_and_act(sac)
     rng = np.random.default_rng(0)
     b = sac.config.batch_size
     batch = {

@@ -6,7 +6,7 @@ the online loop (env steps, replay buffer, checkpoints) lives in ``mcep.collect`
 Each environment step of the online loop takes one gradient step (``update``) and then samples
 the next action with the *updated* actor (``act``). They are two compiled calls so that the
 loop can start the update before it steps the environment and only then ask for the action
-(``mcep.collect.sac_run``); ``update_and_act`` is the two in one call, with the same numbers.
+(``mcep.collect.sac_run``).
 """
 
 from __future__ import annotations
@@ -257,21 +257,6 @@ def act(sac: SAC, actor_params, key: jax.Array, obs: jax.Array):
     key, k_act = jax.random.split(key)
     action, logp = sample_action(sac, actor_params, obs[None], k_act)
     return key, action[0], logp[0]
-
-
-def update_and_act(sac: SAC, state: SACState, batch: dict, obs: jax.Array):
-    """One update, then a stochastic action for ``obs`` (1-D) from the updated actor.
-
-    Returns ``(state, action, log_prob, metrics)``.
-    """
-    state, info = update(sac, state, batch)
-    key, action, logp = act(sac, state.actor, state.key, obs)
-    return state._replace(key=key), action, logp, info
-
-
-def compile_update_and_act(sac: SAC):
-    """``update_and_act`` jitted, with the state donated (updated in place)."""
-    return jax.jit(partial(update_and_act, sac), donate_argnums=(0,))
 
 
 def compile_update(sac: SAC):
