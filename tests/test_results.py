@@ -82,3 +82,111 @@ def test_bench_tables_are_the_benchmarks_own_medians_and_ratios(tmp_path):
     assert out.name == "x_throughput.md"
     assert "| mcep dql | 19.2 | 19.2 |" in text and "| fused dql | 20.0 | 20.0 |" in text
     assert "| mcep_dql_over_fused | 0.963 |" in text and "| td3bc_over_hand_fused | 1.020 |" in text
+
+
+def _choice(path, chosen, scores):
+    """A choose.json with these online scores per (policy, strength)."""
+    path.mkdir(parents=True)
+    pols = [
+        {"policy": p, "strength": s, "online_score": v, "fqe_value": 0.0}
+        for (p, s), v in scores.items()
+    ]
+    record = {
+        "checkpoint_step": 300000,
+        "seeds": [0],
+        "policies": pols,
+        "chosen": {"policy": chosen[0], "strength": chosen[1]},
+        "rank_correlation_fqe_vs_online": 0.5,
+    }
+    (path / "choose.json").write_text(json.dumps(record))
+
+
+def test_choose_tally_sets_each_choice_beside_the_online_best_and_the_fixed_rules(tmp_path):
+    from mcep.experiments.choose_tally import tally_rows, write_tally
+
+    folder = tmp_path / "choose" / "table1-v5"
+    scores = {("target", 2.5): 40.0, ("evaluation", 10.0): 50.0, ("evaluation", 30.0): 60.0}
+    _choice(folder / "td3bc-mcep" / "a", ("evaluation", 10.0), scores)
+    scores = {("target", 2.5): 70.0, ("evaluation", 10.0): 55.0, ("evaluation", 30.0): 65.0}
+    _choice(folder / "td3bc-mcep" / "b", ("target", 2.5), scores)
+    rows = tally_rows(folder)
+    assert [(r["chosen_score"], r["best_score"], r["paper_score"]) for r in rows] == [
+        (50.0, 60.0, 50.0),
+        (70.0, 70.0, 55.0),
+    ]
+    text = write_tally(folder, "results/choose/table1-v5").read_text()
+    # regrets: choose 10 and 0 (mean 5, one hit); paper's alpha^e 10: 10 and 15 (12.5, none);
+    # target: 20 and 0 (10, one hit)
+    assert "| mcep choose (FQE) | 2 | 1 | 5.00 |" in text
+    assert "| always the paper's strength | 2 | 0 | 12.50 |" in text
+    assert "| always the target | 2 | 1 | 10.00 |" in text
+    assert (
+        "| td3bc-mcep | a | 300000 | evaluation 10 | 50.0 | evaluation 30 | 60.0 | 10.0 |" in text
+    )
+
+
+def _row(step, seed, policy, strength, score, ret, name="alpha"):
+    return {"step": step, "seed": seed, "policy": policy, "strength": strength,
+            "strength_name": name, "normalized_score": score, "return_mean": ret}  # fmt: skip
+
+
+def _job(root, name, algo, kind, rows):
+    job = root / name
+    job.mkdir(parents=True)
+    config = {"algo": algo, "dataset": f"data/humanoid-{kind}-v5.hdf5"}
+    (job / "config.json").write_text(json.dumps(config))
+    (job / "run.json").write_text("{}")
+    (job / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    return job
+
+
+def test_humanoid_comparison_cells_and_the_papers_finding(tmp_path):
+    from mcep.experiments.humanoid import write_comparison
+
+    root = tmp_path / "humanoid-v5"
+    for seed, (t, e) in enumerate([(30.0, 50.0), (40.0, 70.0)]):
+        rows = [
+            _row(10, seed, "target", 0.5, 0.0, 0.0),
+            _row(10, seed, "evaluation", 3.0, 0.0, 0.0),
+        ]
+        rows += [
+            _row(20, seed, "target", 0.5, t, 10 * t),
+            _row(20, seed, "evaluation", 3.0, e, 10 * e),
+        ]
+        _job(root, f"mcep{seed}", "td3bc-mcep", "medium", rows)
+        _job(root, f"td3bc{seed}", "td3bc", "medium", [_row(20, seed, "target", 1.0, 45.0, 450.0)])
+        crr = [_row(20, seed, "target", 1.0, 20.0 + seed, 200.0, "beta")]
+        job = _job(root, f"crr{seed}", "crr", "medium", crr)
+        (root / "inference").mkdir(exist_ok=True)
+        rec = {"seed": seed, "policy": "target", "strength": 1.0, "normalized_score": 80.0,
+               "return_mean": 800.0, "selection": {"method": "argmax"}}  # fmt: skip
+        none = {**rec, "normalized_score": 1.0, "selection": {"method": "none"}}
+        lines = [json.dumps(none), json.dumps(rec)]
+        (root / "inference" / f"{job.name}.jsonl").write_text("\n".join(lines) + "\n")
+    write_comparison(root)
+    text = (root / "comparison.md").read_text()
+    line = next(ln for ln in text.splitlines() if ln.startswith("| humanoid-medium-v5 | -"))
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    # 10%-BC, TD3BC, CRR, CRR-Argmax, IQL, TD3BC-MCEP target, TD3BC-MCEP
+    assert cells[1:] == ["-", "45.0 +- 0.0 (2)", "20.5 +- 0.5 (2)", "80.0 +- 0.0 (2)", "-",
+                         "35.0 +- 5.0 (2)", "60.0 +- 10.0 (2)"]  # fmt: skip
+    assert "| humanoid-medium-v5 | - | 450 +- 0 (2) |" in text  # returns table
+    # CRR-Argmax (80) beats TD3BC-MCEP (60 +- 10): the paper's finding is not supported here
+    assert "humanoid-medium-v5 (last evaluation;" in text
+    assert "not supported (CRR-Argmax is highest); not run yet: 10%-BC, IQL." in text
+    assert "- humanoid-medium-expert-v5: not run yet (no verdict)." in text
+    assert "| medium | - | alpha 1 | beta 1 | beta 1 | - | alpha 0.5 | alpha 3 |" in text
+    assert (root / "curves.png").is_file()
+
+
+def test_humanoid_datasets_beside_the_papers(tmp_path):
+    from mcep.experiments.humanoid import write_dataset_table
+
+    card = {"episodes": 1200, "transitions": 1000000, "return_mean": 1900.04,
+            "normalized_return": 31.25, "ref_min_score": 120.0,
+            "ref_max_score": 5400.0}  # fmt: skip
+    (tmp_path / "humanoid-medium-v5.json").write_text(json.dumps(card))
+    (path,) = write_dataset_table(tmp_path)
+    text = path.read_text()
+    assert "| medium | 1200 | 1000000 | 1900.0 | 31.2 | 2488 | 1000000 | 1972.8 |" in text
+    assert "| medium-replay | - | - | - | - | 3008 | 502000 | 830.2 |" in text

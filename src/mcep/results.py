@@ -18,13 +18,13 @@ class ResultsConfig:
 
 
 def run_directories(root: Path) -> list[Path]:
-    """Committed run directories (config.json, run.json, metrics.jsonl) outside table1-v5,
-    whose job folders feed its own tables instead."""
+    """Committed run directories (config.json, run.json, metrics.jsonl) outside table1-v5 and
+    humanoid-v5, whose job folders feed their own tables instead."""
     found = []
     for cfg in sorted(root.rglob("config.json")):
         run = cfg.parent
         if (run / "run.json").is_file() and (run / "metrics.jsonl").is_file():
-            if "table1-v5" not in run.relative_to(root).parts:
+            if not {"table1-v5", "humanoid-v5"} & set(run.relative_to(root).parts):
                 found.append(run)
     return found
 
@@ -32,6 +32,8 @@ def run_directories(root: Path) -> list[Path]:
 def regenerate(root: Path) -> list[Path]:
     from mcep.collect.recipes import write_results_table
     from mcep.experiments.bench_tables import write_bench_tables
+    from mcep.experiments.choose_tally import write_tally
+    from mcep.experiments.humanoid import write_comparison, write_dataset_table
     from mcep.experiments.table1 import write_all
     from mcep.report import read_metrics, write_report
 
@@ -41,10 +43,15 @@ def regenerate(root: Path) -> list[Path]:
         written += [run / "summary.md", run / "curves.png"]
     if list((root / "datasets").glob("*-v5.json")):
         written.append(write_results_table(root / "datasets"))
+        written += write_dataset_table(root / "datasets")
     if (root / "bench").is_dir():
         written += write_bench_tables(root / "bench")
     if (root / "table1-v5").is_dir():
         written += write_all(root / "table1-v5")
+    if (root / "humanoid-v5").is_dir():
+        written += write_comparison(root / "humanoid-v5")
+    if (root / "choose" / "table1-v5").is_dir():
+        written.append(write_tally(root / "choose" / "table1-v5", "results/choose/table1-v5"))
     return written
 
 

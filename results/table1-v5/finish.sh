@@ -1,0 +1,35 @@
+#!/bin/bash
+# Issue 10, after the jobs: for every finished job under runs/table1-v5/<family>/ whose files
+# are not here yet, copy its small files (config.json, run.json, metrics.jsonl; no checkpoints),
+# run protocol 3 (inference-time selection) on the MCEP families, and `mcep choose` on its final
+# checkpoint; then `make results`. Safe to run again: it skips what is done. Run it from the
+# repository root, beside the jobs, e.g. `nice bash results/table1-v5/finish.sh`.
+#   MCEP=...  the mcep command (default .venv/bin/mcep)
+set -e
+M=${MCEP:-.venv/bin/mcep}
+R=results/table1-v5
+for d in runs/table1-v5/*/*/; do
+  d=${d%/}; fam=$(basename "$(dirname "$d")"); job=$(basename "$d")
+  [ -f "$d/config.json" ] && [ ! -e "$d/.claim" ] || continue
+  steps=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['steps'])" "$d/config.json")
+  [ -f "$d/checkpoints/step_$(printf %09d "$steps").npz" ] || continue   # not finished
+  if [ ! -f "$R/$fam/$job/metrics.jsonl" ]; then
+    mkdir -p "$R/$fam/$job"
+    cp "$d/config.json" "$d/run.json" "$d/metrics.jsonl" "$R/$fam/$job/"
+    echo "$fam/$job: small files"
+  fi
+  case $fam in *-mcep) ;; *) continue ;; esac
+  ds=${job#dataset=}; ds=${ds%%__*}; seed=${job##*seeds=}
+  inf=$R/inference/${ds}__${fam}__seeds=$seed.jsonl
+  if [ ! -f "$inf" ]; then
+    tmp=$(mktemp)
+    for sel in none argmax softmax; do "$M" evaluate "$d" --select $sel --json >> "$tmp"; done
+    mkdir -p "$R/inference"; mv "$tmp" "$inf"; echo "$fam/$job: inference"
+  fi
+  c=results/choose/table1-v5/$fam/$job
+  if [ ! -f "$c/choose.json" ] || [ ! -f "$c/choose.md" ] || [ ! -f "$c/choose.png" ]; then
+    mkdir -p "$c"   # all three are written from the finished choice; a cut-off one is redone
+    "$M" choose "$d" --out "$c/choose.json" --markdown "$c/choose.md" --no-progress
+    echo "$fam/$job: choose"
+  fi
+done
