@@ -16,9 +16,12 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 demo: $(VENV)/.installed
 	$(BIN)/mcep demo
 
+# Two test processes (pytest-xdist): CI's two cores; TEST_WORKERS=0 runs them in this one.
+TEST_WORKERS ?= 2
+
 test: $(VENV)/.installed
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q --durations=25
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --durations=25
 
 lint: $(VENV)/.installed
 	$(BIN)/ruff check src tests benchmarks

@@ -34,7 +34,8 @@ def test_default_init_is_flax_orthogonal_bitwise_batched_or_not():
 
 # Several independent vmapped initialisations in one program: with Flax's own orthogonal
 # initializer each is one batched QR, and jaxlib 0.10.2 deadlocks XLA's CPU thread pool on it
-# (with INIT = Flax's initializer this script hung on the 2-core machine, checked by hand).
+# (with INIT = Flax's initializer this script hung on the 2-core machine, checked by hand: in
+# its first call, so ten calls are plenty).
 HANG_SCRIPT = textwrap.dedent(
     """
     import jax
@@ -50,7 +51,7 @@ HANG_SCRIPT = textwrap.dedent(
         return out
 
     f = jax.jit(many)
-    for i in range(40):
+    for i in range(10):
         jax.block_until_ready(f(jax.random.PRNGKey(i)))
     print("done")
     """

@@ -109,6 +109,11 @@ def test_bad_ray_flags_give_one_line_errors(tmp_path, capsys, flags, message):
     assert not (tmp_path / "sweep").exists()
 
 
+# Ten checkpoints: the kill comes after the first, and each chunk of 10 updates (with its
+# evaluation and checkpoint) takes seconds, so nine remain to be redone after the retry.
+STEPS = 100
+
+
 @pytest.mark.slow
 def test_a_killed_worker_is_retried_and_its_job_ends_identical(hopper_random, tmp_path):
     """Two jobs on a local Ray of 2 CPUs; job 0's worker is killed after its first checkpoint.
@@ -118,7 +123,7 @@ def test_a_killed_worker_is_retried_and_its_job_ends_identical(hopper_random, tm
     from mcep.train import train
 
     resources = "[resources]\ncpus = 1\nmax_retries = 2"
-    spec = write_spec(tmp_path / "s.toml", hopper_random, steps=300, resources=resources)
+    spec = write_spec(tmp_path / "s.toml", hopper_random, steps=STEPS, resources=resources)
     out, jobs = load_sweep(spec)
     status, run0 = out / ".ray" / f"{jobs[0].name}.json", Path(jobs[0].config.run.out)
     sweep = subprocess.Popen(
@@ -140,7 +145,7 @@ def test_a_killed_worker_is_retried_and_its_job_ends_identical(hopper_random, tm
             pytest.fail("job 0 wrote no checkpoint in time")
         first = json.loads(status.read_text())
         assert json.loads((run0 / ".claim").read_text())["pid"] == first["pid"]
-        assert found[-1][0] < 300, "job 0 finished before it could be killed"
+        assert found[-1][0] < STEPS, "job 0 finished before it could be killed"
         os.kill(first["pid"], signal.SIGKILL)
         printed, _ = sweep.communicate(timeout=420)
     finally:
@@ -149,8 +154,8 @@ def test_a_killed_worker_is_retried_and_its_job_ends_identical(hopper_random, tm
     assert sweep.returncode == 0, printed
     assert f"[job 0] {jobs[0].name}: submitted, step" in printed
     assert "retries 1 (retried after:" in printed
-    assert f"[job 0] {jobs[0].name}: done, step 300/300, retries 1" in printed
-    assert f"[job 1] {jobs[1].name}: done, step 300/300, retries 0" in printed
+    assert f"[job 0] {jobs[0].name}: done, step {STEPS}/{STEPS}, retries 1" in printed
+    assert f"[job 1] {jobs[1].name}: done, step {STEPS}/{STEPS}, retries 0" in printed
     assert "| 1 | 5 | target | alpha=5 |" in printed  # the --report table at the end
     assert json.loads(status.read_text())["pid"] != first["pid"]
     assert not (run0 / ".claim").exists()
