@@ -184,9 +184,9 @@ def test_humanoid_datasets_beside_the_papers(tmp_path):
 
     card = {"episodes": 1200, "transitions": 1000000, "return_mean": 1900.04,
             "normalized_return": 31.25, "ref_min_score": 120.0,
-            "ref_max_score": 5400.0}  # fmt: skip
+            "ref_max_score": 5400.0, "policy_return": 1500.0}  # fmt: skip
     (tmp_path / "humanoid-medium-v5.json").write_text(json.dumps(card))
     (path,) = write_dataset_table(tmp_path)
     text = path.read_text()
-    assert "| medium | 1200 | 1000000 | 1900.0 | 31.2 | 2488 | 1000000 | 1972.8 |" in text
-    assert "| medium-replay | - | - | - | - | 3008 | 502000 | 830.2 |" in text
+    assert "| medium | 1200 | 1000000 | 1900.0 | 31.2 | 1500.0 | 2488 | 1000000 | 1972.8 |" in text
+    assert "| medium-replay | - | - | - | - | - | 3008 | 502000 | 830.2 |" in text

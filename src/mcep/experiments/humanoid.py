@@ -57,18 +57,20 @@ def dataset_table(datasets: Path) -> str | None:
         trajectories, transitions, mean = PAPER_DATASETS[kind]
         c = cards.get(kind)
         ours = (
-            ["-"] * 4
+            ["-"] * 5
             if c is None
             else [
                 str(c["episodes"]),
                 str(c["transitions"]),
                 f"{c['return_mean']:.1f}",
                 "-" if c["normalized_return"] is None else f"{c['normalized_return']:.1f}",
+                " / ".join(f"{r:.1f}" for r in np.atleast_1d(c.get("policy_return", []))) or "-",
             ]
         )
         rows.append([kind, *ours, str(trajectories), str(transitions), f"{mean:.1f}"])
-    header = ["dataset", "episodes", "transitions", "mean return", "normalised", "paper: "
-              "trajectories", "paper: transitions", "paper: mean return"]  # fmt: skip
+    header = ["dataset", "episodes", "transitions", "mean return", "normalised",
+              "behaviour policy's deterministic return", "paper: trajectories",
+              "paper: transitions", "paper: mean return"]  # fmt: skip
     ref = next(iter(cards.values()))
     return (
         "# Humanoid datasets: ours (Humanoid-v5) beside the paper's (Humanoid-v2)\n\n"
@@ -76,7 +78,11 @@ def dataset_table(datasets: Path) -> str | None:
         + "\n\nOurs: the cards `humanoid-<kind>-v5.json` (`mcep data make`; their commands are "
         "in `table.md`); normalised with ref_min_score "
         f"{ref['ref_min_score']:.1f} (uniform random) and ref_max_score "
-        f"{ref['ref_max_score']:.1f} (our expert SAC policy), 100 episodes each. The paper's: "
+        f"{ref['ref_max_score']:.1f} (our expert SAC policy), 100 episodes each. The behaviour "
+        "policy's deterministic return (100 episodes; medium / expert for medium-expert) is "
+        "what the medium rule looks at (first SAC snapshot at 1/3 of the expert's "
+        "evaluation); the datasets are drawn with its stochastic actions, as D4RL's are, and "
+        "on Humanoid those score far higher than the deterministic ones. The paper's: "
         "its table of Humanoid dataset statistics, collected on Humanoid-v2 (376-dimensional "
         "observations; v5 has 348) with its own SAC run, so only the orders of magnitude are "
         "comparable. Our medium-replay is the SAC replay buffer up to the medium snapshot, as "
