@@ -322,8 +322,11 @@ def _replay_rows(env_id: str, info: dict[str, Any], run: Path | None, progress: 
             sha = arrays_sha256({k: f[k] for k in f.files})
         if sha != info["weights_sha256"]:
             print(
-                f"warning: {snap} differs from the committed medium policy (another machine "
-                "kind?); the replay rows may differ from the original run's",
+                f"warning: {snap} differs from the committed medium policy; the replay rows "
+                "may differ from the original run's. XLA's CPU numerics depend on the machine "
+                f"kind and on how many cores this process may use ({len(os.sched_getaffinity(0))} "
+                "here): re-run with the original run's count (see results/datasets/README.md; "
+                "e.g. `taskset -c 0` for one) after removing the re-run's folder",
                 file=sys.stderr,
             )
     rows = read_rows(run, step)
