@@ -120,9 +120,7 @@ def load_jobs(root: Path) -> dict[tuple[str, str], list[dict]]:
                 method = (rec.get("selection") or {}).get("method", "none")
                 if method == "none" or rec["policy"] != "target":
                     continue
-                found[(kind, config["algo"])].append(
-                    {**rec, "policy": method, "step": step, "seed": rec["seed"]}
-                )
+                found[(kind, config["algo"])].append({**rec, "policy": method, "step": step})
     return dict(found)
 
 
@@ -133,18 +131,7 @@ def _strength(rows: list[dict], role: str) -> float | None:
 
 def _values(rows: list[dict], role: str, which: str, key: str) -> list[float]:
     s = _strength(rows, role)
-    if s is None:
-        return []
-    if key == "normalized_score":
-        return scores(rows, role, s, which)
-    gone = diverged_seeds(rows)
-    out = []
-    mine = [r for r in rows if r.get("policy") == role and r["seed"] not in gone]
-    for seed in sorted({r["seed"] for r in mine}):
-        seq = sorted((r for r in mine if r["seed"] == seed), key=lambda r: r["step"])
-        vals = [r[key] for r in seq]
-        out.append(vals[-1] if which == "last" else max(vals))
-    return out
+    return [] if s is None else scores(rows, role, s, which, key)
 
 
 def comparison_table(jobs: dict, which: str, key: str) -> str:

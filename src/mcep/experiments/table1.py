@@ -60,8 +60,10 @@ def load_family(root: Path, family: str) -> dict[str, list[dict]]:
     return dict(found)
 
 
-def scores(rows: list[dict], role: str, strength: float, which: str = "last") -> list[float]:
-    """Per healthy seed, the last (or best) normalised score of one policy."""
+def scores(
+    rows: list[dict], role: str, strength: float, which: str = "last", key: str = "normalized_score"
+) -> list[float]:
+    """Per healthy seed, the last (or best) normalised score (or ``key``) of one policy."""
     gone = diverged_seeds(rows)
     mine = [
         r
@@ -75,7 +77,7 @@ def scores(rows: list[dict], role: str, strength: float, which: str = "last") ->
     out = []
     for seed in sorted({r["seed"] for r in mine}):
         seq = sorted((r for r in mine if r["seed"] == seed), key=lambda r: r["step"])
-        vals = [r["normalized_score"] for r in seq]
+        vals = [r[key] for r in seq]
         out.append(vals[-1] if which == "last" else max(vals))
     return out
 
