@@ -496,6 +496,7 @@ def test_bc10_trains_on_its_top_episodes_only(hopper_random):
     from helpers import train_config
 
     from mcep.data import load_dataset
+    from mcep.policy_eval import q_probe_rows
     from mcep.train import Run
 
     full = load_dataset(str(hopper_random))
@@ -510,5 +511,14 @@ def test_bc10_trains_on_its_top_episodes_only(hopper_random):
     # The state statistics are the kept subset's own.
     np.testing.assert_allclose(run.prepared.obs_mean, kept.observations.mean(0), rtol=1e-5)
     assert len(run.prepared.arrays[0]) == len(kept) < len(full)
+    # On the device, the host copies go; the Q probe's rows and the dataset's facts stay.
+    host, facts = run.prepared.arrays, run.facts()
+    data = run.device_data()
+    assert run.dataset is None and run.prepared.arrays == () and run.facts() == facts
+    for a, b in zip(data, host, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), b)
+    idx = q_probe_rows(len(host[0]))
+    np.testing.assert_array_equal(run.probe_data[0], host[0][idx])
+    np.testing.assert_array_equal(run.probe_data[1], host[1][idx])
     with pytest.raises(UserError, match="--top-fraction"):
         train_config("bc-10", hopper_random, top_fraction=0.0)

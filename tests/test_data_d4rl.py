@@ -110,6 +110,17 @@ def test_next_observations_key_option(tmp_path):
     np.testing.assert_array_equal(ds.episode_returns, RETURNS)
 
 
+def test_shift_view_does_not_read_the_next_observations_key(tmp_path):
+    # The shift view never uses the key (it is as large as the observations), so a bad one is
+    # no reason to refuse the file; the key view still checks it.
+    arrays = rows(next_obs=True)
+    arrays["next_observations"] = arrays["next_observations"][:, :1]  # wrong width
+    path = write_raw(tmp_path / "x.hdf5", arrays)
+    check_standard_view(load_d4rl(path))
+    with pytest.raises(UserError, match="next_observations.*same width"):
+        load_d4rl(path, next_obs="key")
+
+
 def test_next_obs_key_option_needs_key(tmp_path):
     with pytest.raises(UserError, match="next_observations"):
         load_d4rl(write_raw(tmp_path / "x.hdf5", rows()), next_obs="key")

@@ -47,12 +47,20 @@ def transition_arrays(dataset, mean, std, reward_scale: float = 1.0) -> tuple[np
     """(observations, actions, rewards, next_observations, dones) as float32, observations
     standardised with ``mean`` and ``std``, rewards multiplied by ``reward_scale``."""
     return (
-        ((dataset.observations - mean) / std).astype(np.float32),
+        _standardized(dataset.observations, mean, std),
         dataset.actions.astype(np.float32),
         (dataset.rewards * reward_scale).astype(np.float32),
-        ((dataset.next_observations - mean) / std).astype(np.float32),
+        _standardized(dataset.next_observations, mean, std),
         dataset.dones.astype(np.float32),
     )
+
+
+def _standardized(x: np.ndarray, mean, std) -> np.ndarray:
+    """float32 ``(x - mean) / std`` with one temporary, not three (the same numbers: the same
+    two operations in the same dtype, the division done in place)."""
+    out = np.subtract(x, mean)
+    np.divide(out, std, out=out)
+    return out.astype(np.float32, copy=False)
 
 
 def fixed_length_chunk(step_fn, length: int):

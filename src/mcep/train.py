@@ -107,9 +107,43 @@ class Run:
         states = [init(k, self.spec) for k in self.init_keys]
         return jax.tree.map(lambda *xs: jax.numpy.stack(xs), *states)
 
+    def device_data(self) -> tuple:
+        """The training arrays, put on the device once. The host copies go (the dataset's and
+        the standardised ones; a 2M-row Humanoid dataset would otherwise be held three times);
+        the Q probe's rows and the dataset's facts are kept."""
+        import jax
+
+        host = list(self.prepared.arrays)
+        idx = q_probe_rows(len(host[0]))
+        self.probe_data = (host[0][idx], host[1][idx])
+        self._dataset_facts = self.dataset_facts()
+        self.dataset = None
+        self.prepared = dataclasses.replace(self.prepared, arrays=())
+        data = []
+        for i in range(len(host)):  # one array at a time: at most one held twice
+            data.append(jax.device_put(host[i]).block_until_ready())
+            host[i] = None
+        return tuple(data)
+
+    def dataset_facts(self) -> dict:
+        if self.dataset is None:
+            return self._dataset_facts
+        ds = self.dataset
+        return {
+            "source": ds.source,
+            "transitions": len(ds),
+            "episodes": ds.num_episodes,
+            "return_mean": float(ds.episode_returns.mean()) if ds.num_episodes else None,
+            # bc-10: what the top-fraction filter kept (the numbers above are after it).
+            **{
+                k: ds.metadata[k]
+                for k in ("top_fraction", "episodes_before_filter")
+                if k in ds.metadata
+            },
+        }
+
     def facts(self) -> dict:
         """What evaluating this run later needs without re-reading the dataset."""
-        ds = self.dataset
         return {
             "env_id": self.env_id,
             "obs_dim": self.spec.obs_dim,
@@ -118,18 +152,7 @@ class Run:
             if self.ref is None
             else {"min": self.ref.min, "max": self.ref.max, "source": self.ref.source},
             "reward_scale": self.prepared.reward_scale,
-            "dataset": {
-                "source": ds.source,
-                "transitions": len(ds),
-                "episodes": ds.num_episodes,
-                "return_mean": float(ds.episode_returns.mean()) if ds.num_episodes else None,
-                # bc-10: what the top-fraction filter kept (the numbers above are after it).
-                **{
-                    k: ds.metadata[k]
-                    for k in ("top_fraction", "episodes_before_filter")
-                    if k in ds.metadata
-                },
-            },
+            "dataset": self.dataset_facts(),
             "slots": [list(s) for s in self.agent.slots],
         }
 
@@ -365,7 +388,7 @@ def _train_loop(run: Run, log, states, window, guard, start: int, progress: bool
 
     opts = run.cfg.run
     out, agent = run.out, run.agent
-    data = tuple(jax.device_put(a) for a in run.prepared.arrays)
+    data = run.device_data()
     unit = math.gcd(opts.log_every, opts.eval_every)
     chunk_fn = make_chunk_fn(agent, opts.batch_size, unit)
     policy_fn = make_policy_fn(agent, run.prepared.obs_mean, run.prepared.obs_std)
@@ -432,11 +455,10 @@ def evaluation_rows(run: Run, states, policy_fn, step: int, normalized_score, re
     q_pi = q_gap = None
     probe = run.q_probe
     if probe is not None:
-        obs, actions = run.prepared.arrays[0], run.prepared.arrays[1]
-        idx = q_probe_rows(len(obs))
+        obs, actions = run.probe_data
         q_pi, q_gap = (
             np.asarray(x)
-            for x in probe(states, obs[idx], actions[idx], jax.random.fold_in(key, Q_PROBE_STREAM))
+            for x in probe(states, obs, actions, jax.random.fold_in(key, Q_PROBE_STREAM))
         )
     rows = []
     for i, seed in enumerate(run.seeds):

@@ -8,7 +8,7 @@ Transition view (d4rl ``qlearning_dataset``, with one deliberate difference):
   **except** a row flagged both terminal and timeout (Gymnasium produces these): that is a true
   termination, kept with ``done = 1`` (d4rl would drop it);
 * the last row is dropped (it has no ``observations[i+1]``), even when the file has a
-  ``next_observations`` key.
+  ``next_observations`` key (which this view neither uses nor reads).
 
 ``next_obs="key"`` instead takes ``next_observations[i]`` from the file (it must exist); the same
 rows are dropped except the last one, which is then kept (unless it is a plain timeout). Without
@@ -214,7 +214,7 @@ def load_d4rl(path: str | os.PathLike, next_obs: Literal["shift", "key"] = "shif
                 raise UserError(
                     f"{path}: missing key 'next_observations' (needed for next_obs='key')"
                 )
-        if "next_observations" in f:
+            # (shift does not use the key, so does not read it: it is as large as obs)
             file_next = as_matrix(
                 path, "next_observations", read_array(path, f, "next_observations")
             )
@@ -249,20 +249,25 @@ def load_d4rl(path: str | os.PathLike, next_obs: Literal["shift", "key"] = "shif
     if next_obs == "shift":
         keep[-1] = False
         idx = np.flatnonzero(keep)
-        nxt = obs[idx + 1]
+        nxt = obs[idx + 1].astype(np.float32, copy=False)
     else:
         idx = np.flatnonzero(keep)
-        nxt = file_next[idx]  # type: ignore[index]
+        nxt = file_next[idx].astype(np.float32, copy=False)  # type: ignore[index]
+    # Row selections are fresh arrays: convert without another copy, and let each file array
+    # go once it is selected (a 2M-row Humanoid file is 2.8 GB of observations).
+    arrays = file_next = None
+    observations = obs[idx].astype(np.float32, copy=False)
+    obs = None
 
     env_id = attrs.get("env_id", metadata.get("env_id"))
     extra = {k: v for k, v in attrs.items() if k not in ("ref_min_score", "ref_max_score")}
     for k, v in extra.items():
         metadata.setdefault(k, v)
     return Dataset(
-        observations=obs[idx].astype(np.float32),
+        observations=observations,
         actions=actions[idx].astype(np.float32),
         rewards=rewards[idx].astype(np.float32),
-        next_observations=nxt.astype(np.float32),
+        next_observations=nxt,
         dones=term[idx].astype(np.float32),
         episode_returns=episode_returns_from_flags(rewards, term | tout),
         env_id=None if env_id is None else str(env_id),
