@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import tyro
 
+from mcep.cores import xla_threads
 from mcep.errors import UserError
 
 
@@ -46,8 +47,9 @@ class BenchConfig:
     json: bool = False
     """Print only the JSON line."""
     threads: int | None = None
-    """Run XLA on this many cores (pinned to free ones, as each `mcep sweep --ray` task on CPU
-    is); default: every core of the process."""
+    """Run on this many cores (pinned to free ones, as each `mcep sweep --ray` task on CPU
+    is); default: every core of the process. XLA's thread pool keeps mcep's fixed size
+    (`PJRT_NPROC`, default 2; the JSON's xla_threads)."""
 
 
 def synthetic_data(n: int, obs_dim: int, act_dim: int, seed: int = 0):
@@ -108,6 +110,7 @@ def measure(agent, cfg: BenchConfig) -> dict:
         "device": jax.devices()[0].platform,
         "threads": cfg.threads,
         "cores": sorted(os.sched_getaffinity(0)),
+        "xla_threads": xla_threads(),
     }
 
 

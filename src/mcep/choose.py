@@ -41,6 +41,7 @@ from typing import Annotated, Any, NamedTuple
 import numpy as np
 import tyro
 
+from mcep.cores import xla_threads
 from mcep.errors import UserError
 
 
@@ -418,6 +419,7 @@ def choose(args: ChooseConfig) -> dict:
         "start_states": int(starts.size),
         "fqe": asdict(args.fqe) | {"discount": discount},
         "fqe_seed": args.seed,
+        "xla_threads": xla_threads(),  # FQE's numbers depend on it (mcep.cores)
         "fqe_final_td_loss": [float(x) for x in losses[-1]],
         # Every policy's FQE value (mean over seeds) after every chunk of updates; the last
         # ``averaged_chunks`` are averaged into fqe_value.

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from mcep.config import TrainConfig
+from mcep.cores import use_xla_threads, xla_threads
 from mcep.engine import make_chunk_fn, prepare_data, schedule
 from mcep.errors import UserError
 from mcep.loggers import LoggedMetrics, check_available, make_loggers
@@ -146,6 +147,8 @@ class Run:
         """What evaluating this run later needs without re-reading the dataset."""
         return {
             "env_id": self.env_id,
+            # XLA's CPU thread pool: its size changes the numbers (mcep.cores); resume uses it.
+            "xla_threads": xla_threads(),
             "obs_dim": self.spec.obs_dim,
             "act_dim": self.spec.act_dim,
             "reference_scores": None
@@ -318,6 +321,8 @@ def train(
     """Run (or continue) training as the run directory's only writer; returns it."""
     from mcep.rundir import RunClaim
 
+    if resume:  # before Run starts JAX: continue on the XLA thread count the run used
+        warn_unless_same_xla_threads(Path(cfg.run.out))
     run = Run(cfg)  # every check that needs no file of the run: nothing is written before
     check_available(run.cfg.run.logger)
     existed = run.out.exists()
@@ -328,6 +333,19 @@ def train(
         if not existed and not isinstance(err, Diverged):
             _remove_if_empty(run.out)
         raise
+
+
+def warn_unless_same_xla_threads(out: Path) -> None:
+    """Use the XLA thread count recorded in ``out``/run.json; warn if that cannot be done."""
+    import json
+
+    try:
+        recorded = json.loads((out / "run.json").read_text()).get("xla_threads")
+    except (OSError, ValueError, AttributeError):
+        return  # no record (a new run, or one from before mcep recorded it)
+    warning = use_xla_threads(recorded, str(out))
+    if warning:
+        print(f"mcep: warning: {warning}", file=sys.stderr)
 
 
 def _remove_if_empty(directory: Path) -> None:

@@ -39,6 +39,7 @@ from mcep.collect.policies import (
     random_reference,
     write_json,
 )
+from mcep.cores import use_xla_threads, xla_threads
 from mcep.data.episodes import flagged_episode_bounds
 from mcep.errors import UserError
 
@@ -308,6 +309,10 @@ def _replay_rows(env_id: str, info: dict[str, Any], run: Path | None, progress: 
     run = Path(run) if run else DEFAULT_CACHE / "collect" / f"{env_slug(env_id)}-seed{rc['seed']}"
     have = max((b for _, b, _ in row_files(run / "buffer")), default=0)
     if have < step:
+        # The SAC re-run reproduces the original only on its XLA thread count (mcep.cores).
+        warning = use_xla_threads(info.get("xla_threads"), f"the SAC run behind {env_id}")
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
         print(
             f"re-running SAC on {env_id} to step {step} in {run} to rebuild its replay buffer "
             f"(~{step / 150 / 60:.0f} min at ~150 steps/s; resumable)",
@@ -324,9 +329,10 @@ def _replay_rows(env_id: str, info: dict[str, Any], run: Path | None, progress: 
             print(
                 f"warning: {snap} differs from the committed medium policy; the replay rows "
                 "may differ from the original run's. XLA's CPU numerics depend on the machine "
-                f"kind and on how many cores this process may use ({len(os.sched_getaffinity(0))} "
-                "here): re-run with the original run's count (see results/datasets/README.md; "
-                "e.g. `taskset -c 0` for one) after removing the re-run's folder",
+                f"kind and on its CPU thread count ({xla_threads()} here, "
+                f"{info.get('xla_threads', 'not recorded')} in the original run; "
+                "results/datasets/README.md): remove the re-run's folder and run again with "
+                "the original's count (PJRT_NPROC=N)",
                 file=sys.stderr,
             )
     rows = read_rows(run, step)

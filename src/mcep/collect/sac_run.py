@@ -37,6 +37,7 @@ import tyro
 
 from mcep.algos.sac import SACConfig
 from mcep.collect.policies import EVAL_SEED_BASE, episode_returns, save_policy, write_json
+from mcep.cores import use_xla_threads, xla_threads
 from mcep.errors import UserError
 from mcep.io_util import atomic_write_bytes
 
@@ -259,6 +260,7 @@ def _check_config(cfg: CollectConfig) -> None:
     if not path.exists():
         return
     saved = json.loads(path.read_text())
+    saved.pop("xla_threads", None)  # not a setting: put back by train_sac
     mine = json.loads(json.dumps(cfg.run_fields()))
     diff = [k for k in sorted(set(saved) | set(mine)) if saved.get(k) != mine.get(k)]
     if diff:
@@ -291,7 +293,13 @@ def train_sac(cfg: CollectConfig, stop_at: int | None = None) -> dict[str, Any]:
     run = Path(cfg.out)
     run.mkdir(parents=True, exist_ok=True)
     _check_config(cfg)
-    write_json(run / "config.json", cfg.run_fields())
+    # XLA's CPU thread count changes the numbers (mcep.cores): a resumed run keeps its own.
+    if (run / "config.json").exists():
+        recorded = json.loads((run / "config.json").read_text()).get("xla_threads")
+        warning = use_xla_threads(recorded, str(run))
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
+    write_json(run / "config.json", {**cfg.run_fields(), "xla_threads": xla_threads()})
 
     env = make_env(cfg.env_id)
     low = env.action_space.low.astype(np.float32)
@@ -436,6 +444,7 @@ def train_sac(cfg: CollectConfig, stop_at: int | None = None) -> dict[str, Any]:
                 "action_high": high.tolist(),
                 "obs_dim": obs_dim,
                 "run_config": cfg.run_fields(),
+                "xla_threads": xla_threads(),
             }
             save_policy(run / "policies" / f"step_{t:09d}", arrays, info)
             line = {
