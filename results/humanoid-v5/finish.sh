@@ -6,6 +6,8 @@
 # Safe to run again: it skips what is done. Run it from the repository root.
 #   MCEP=...  the mcep command (default .venv/bin/mcep)
 set -e
+# The jobs ran XLA on one CPU thread (README): evaluate and choose on that count too.
+export PJRT_NPROC=${PJRT_NPROC:-1}
 M=${MCEP:-.venv/bin/mcep}
 R=results/humanoid-v5
 for d in runs/humanoid-v5/*/; do

@@ -6,6 +6,8 @@
 # repository root, beside the jobs, e.g. `nice bash results/table1-v5/finish.sh`.
 #   MCEP=...  the mcep command (default .venv/bin/mcep)
 set -e
+# The jobs ran XLA on one CPU thread (README): evaluate and choose on that count too.
+export PJRT_NPROC=${PJRT_NPROC:-1}
 M=${MCEP:-.venv/bin/mcep}
 R=results/table1-v5
 for d in runs/table1-v5/*/*/; do
