@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import h5py
 import jax
 import numpy as np
@@ -145,6 +147,11 @@ def test_medium_replay_remade_by_rerunning_sac(tmp_path):
     export_policies(cfg)
     _, info = load_policy(tmp_path / "pol" / "hopper-v5" / "medium")
     assert info["training_step"] == 200 and info["run_config"]["seed"] == 0
+    # The XLA thread count, which changes the numbers, is recorded with the run and its policies.
+    from mcep.cores import xla_threads
+
+    recorded = json.loads((cfg.out / "config.json").read_text())["xla_threads"]
+    assert info["xla_threads"] == xla_threads() == recorded
     from_run = make_dataset("hopper-medium-replay-v5", policies=tmp_path / "pol", run=cfg.out)
     remade = make_dataset(
         "hopper-medium-replay-v5", policies=tmp_path / "pol", run=tmp_path / "fresh"
