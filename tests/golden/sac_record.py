@@ -72,8 +72,26 @@ def run_digest(run: Path, state=None) -> dict[str, str]:
     for path in sorted(p for p in run.rglob("*") if p.is_file()):
         rel = path.relative_to(run).as_posix()
         clocked = path.name in ("progress.jsonl", "meta.json")
-        digest[rel] = _sha(_without_clock(path.read_text()) if clocked else path.read_bytes())
+        if clocked:
+            data = _without_clock(path.read_text())
+        elif path.suffix == ".json":
+            data = _without_added_keys(path.read_text())
+        else:
+            data = path.read_bytes()
+        digest[rel] = _sha(data)
     return digest
+
+
+# Keys that records gained after the fixture was recorded (with the code before the speed
+# work); each file is hashed as it would be without them, written as the run writes its JSON.
+ADDED_KEYS = ("xla_threads",)
+
+
+def _without_added_keys(text: str) -> bytes:
+    obj = json.loads(text)
+    if isinstance(obj, dict):
+        obj = {k: v for k, v in obj.items() if k not in ADDED_KEYS}
+    return json.dumps(obj, indent=1, sort_keys=True).encode()
 
 
 def run_case(name: str, out: Path, interrupted: bool = False) -> dict[str, str]:
