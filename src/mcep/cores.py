@@ -20,6 +20,7 @@ resumed run, a dataset remade from a SAC run) before JAX starts its CPU client.
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -66,8 +67,6 @@ def _set(n: int) -> None:
 
 
 def _cpu_client_started() -> bool:
-    import sys
-
     if "jax" not in sys.modules:
         return False
     from jax._src import xla_bridge

@@ -87,6 +87,19 @@ class Run:
         if cfg.run.q_bound is None:
             run_opts = dataclasses.replace(cfg.run, q_bound=default_q_bound(cfg, self.prepared))
             self.cfg = cfg = dataclasses.replace(cfg, run=run_opts)
+        ds = self.dataset
+        self.dataset_facts = {  # run.json's; kept when device_data drops the dataset
+            "source": ds.source,
+            "transitions": len(ds),
+            "episodes": ds.num_episodes,
+            "return_mean": float(ds.episode_returns.mean()) if ds.num_episodes else None,
+            # bc-10: what the top-fraction filter kept (the numbers above are after it).
+            **{
+                k: ds.metadata[k]
+                for k in ("top_fraction", "episodes_before_filter")
+                if k in ds.metadata
+            },
+        }
         self.ref = reference_scores(
             self.env_id, self.dataset.ref_min_score, self.dataset.ref_max_score
         )
@@ -111,13 +124,12 @@ class Run:
     def device_data(self) -> tuple:
         """The training arrays, put on the device once. The host copies go (the dataset's and
         the standardised ones; a 2M-row Humanoid dataset would otherwise be held three times);
-        the Q probe's rows and the dataset's facts are kept."""
+        the Q probe's rows are kept."""
         import jax
 
         host = list(self.prepared.arrays)
         idx = q_probe_rows(len(host[0]))
         self.probe_data = (host[0][idx], host[1][idx])
-        self._dataset_facts = self.dataset_facts()
         self.dataset = None
         self.prepared = dataclasses.replace(self.prepared, arrays=())
         data = []
@@ -125,23 +137,6 @@ class Run:
             data.append(jax.device_put(host[i]).block_until_ready())
             host[i] = None
         return tuple(data)
-
-    def dataset_facts(self) -> dict:
-        if self.dataset is None:
-            return self._dataset_facts
-        ds = self.dataset
-        return {
-            "source": ds.source,
-            "transitions": len(ds),
-            "episodes": ds.num_episodes,
-            "return_mean": float(ds.episode_returns.mean()) if ds.num_episodes else None,
-            # bc-10: what the top-fraction filter kept (the numbers above are after it).
-            **{
-                k: ds.metadata[k]
-                for k in ("top_fraction", "episodes_before_filter")
-                if k in ds.metadata
-            },
-        }
 
     def facts(self) -> dict:
         """What evaluating this run later needs without re-reading the dataset."""
@@ -155,7 +150,7 @@ class Run:
             if self.ref is None
             else {"min": self.ref.min, "max": self.ref.max, "source": self.ref.source},
             "reward_scale": self.prepared.reward_scale,
-            "dataset": self.dataset_facts(),
+            "dataset": self.dataset_facts,
             "slots": [list(s) for s in self.agent.slots],
         }
 

@@ -255,12 +255,13 @@ def _truncate_progress(path: Path, step: int) -> None:
 # ---------------------------------------------------------------- the loop
 
 
-def _check_config(cfg: CollectConfig) -> None:
+def _check_config(cfg: CollectConfig) -> int | None:
+    """Refuse a resume with other settings; return the run's recorded XLA thread count."""
     path = cfg.out / "config.json"
     if not path.exists():
-        return
+        return None
     saved = json.loads(path.read_text())
-    saved.pop("xla_threads", None)  # not a setting: put back by train_sac
+    threads = saved.pop("xla_threads", None)  # not a setting: put back by train_sac
     mine = json.loads(json.dumps(cfg.run_fields()))
     diff = [k for k in sorted(set(saved) | set(mine)) if saved.get(k) != mine.get(k)]
     if diff:
@@ -268,6 +269,7 @@ def _check_config(cfg: CollectConfig) -> None:
         raise UserError(
             f"{path}: run was started with {detail}; pass the same flags or a new --out"
         )
+    return threads
 
 
 def _on_host(act_out) -> tuple[np.ndarray, np.float32]:
@@ -292,13 +294,10 @@ def train_sac(cfg: CollectConfig, stop_at: int | None = None) -> dict[str, Any]:
         )
     run = Path(cfg.out)
     run.mkdir(parents=True, exist_ok=True)
-    _check_config(cfg)
     # XLA's CPU thread count changes the numbers (mcep.cores): a resumed run keeps its own.
-    if (run / "config.json").exists():
-        recorded = json.loads((run / "config.json").read_text()).get("xla_threads")
-        warning = use_xla_threads(recorded, str(run))
-        if warning:
-            print(f"warning: {warning}", file=sys.stderr)
+    warning = use_xla_threads(_check_config(cfg), str(run))
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
     write_json(run / "config.json", {**cfg.run_fields(), "xla_threads": xla_threads()})
 
     env = make_env(cfg.env_id)
