@@ -65,6 +65,71 @@ def test_results_twice_writes_the_same_bytes(results_tree):
     assert first == again and any(p.suffix == ".png" for p in first)
 
 
+def _load_job_state():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "results" / "job_state.py"
+    spec = importlib.util.spec_from_file_location("job_state", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.job_state
+
+
+def _table1_job(root, name, config, rows):
+    job = root / name
+    job.mkdir(parents=True)
+    (job / "config.json").write_text(json.dumps(config))
+    (job / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_awac_and_stable_q_jobs_fill_their_columns_and_a_diverged_job_is_over(
+    hopper_random, tmp_path
+):
+    """Protocols 2 and 4: an AWAC-MCEP job fills the AWAC columns with its last scores; plain
+    TD3BC jobs fill the stable-Q zone, where a real run whose every seed the divergence guard
+    stopped (a bound of 0.001 trips at the first update) is over for the finish scripts, not
+    unfinished, and reads "Q diverged"."""
+    job_state = _load_job_state()
+    data = tmp_path / "hopper-medium-replay-v5.hdf5"
+    shutil.copy(hopper_random, data)
+    run = tmp_path / "runs" / "diverged"
+    args = ["train", "td3bc", "--dataset", str(data), "--steps", "20", "--eval-every", "20"]
+    args += ["--log-every", "20", "--eval-episodes", "1", "--hidden", "16", "16", "--seeds", "0"]
+    args += ["--batch-size", "32", "--alpha-target", "100", "--q-bound", "0.001"]
+    assert main([*args, "--no-progress", "--out", str(run)]) == 3  # no seed is left
+    assert job_state(run) == "diverged"  # though the last chunk wrote its last checkpoint
+    out = tmp_path / "results" / "table1-v5"
+    (out / "td3bc" / "diverged").mkdir(parents=True)
+    for f in ("config.json", "run.json", "metrics.jsonl"):
+        shutil.copy(run / f, out / "td3bc" / "diverged" / f)
+
+    ds = "data/hopper-medium-replay-v5.hdf5"
+    evals = [_row(20, 0, "target", 1.0, 30.0, 0.0, "lambda")] + [
+        _row(20, 0, "evaluation", lam, score, 0.0, "lambda")
+        for lam, score in ((1.4, 20.0), (1.0, 31.0), (0.6, 44.0))
+    ]
+    evals = [{**r, "episodes": 10} for r in evals]
+    _table1_job(out / "awac-mcep", "a", {"algo": "awac-mcep", "dataset": ds}, evals)
+    bounded = [{**_row(20, 0, "target", 10.0, 25.0, 0.0), "episodes": 5}]
+    config = {"algo": "td3bc", "dataset": ds, "alpha_target": 10.0, "steps": 20, "seeds": [0]}
+    _table1_job(out / "td3bc", "b", config, bounded)
+    assert job_state(out / "td3bc" / "b") == "unfinished"  # no checkpoint of its last step
+
+    assert main(["results", "--root", str(tmp_path / "results")]) == 0
+    (line,) = [ln for ln in (out / "table1.md").read_text().splitlines()
+               if ln.startswith("| hopper-medium-replay-v5 |")]  # fmt: skip
+    assert line == "| hopper-medium-replay-v5 | - | - | 30.0 +- 0.0 (1) | 44.0 +- 0.0 (1) |"
+    ablation = (out / "ablation.md").read_text()
+    assert "| - | - | - | 20.0 +- 0.0 (1) | 31.0 +- 0.0 (1) | 44.0 +- 0.0 (1) |" in ablation
+    strengths = (out / "strengths.md").read_text()
+    assert "| - | 25.0 +- 0.0 (1) Q bounded | - | - Q diverged (seed 0) |" in strengths
+    claims = (out / "claims.md").read_text()
+    assert "- plain TD3BC alpha 10 on hopper-medium-replay-v5: Q bounded" in claims
+    assert "- plain TD3BC alpha 100 on hopper-medium-replay-v5: Q diverged (seed 0)" in claims
+    assert "5-10 episodes per evaluation;" in claims  # the rows' own counts, not a typed one
+
+
 def test_bench_tables_are_the_benchmarks_own_medians_and_ratios(tmp_path):
     from mcep.experiments.bench_tables import write_bench_tables
 

@@ -1,9 +1,11 @@
 #!/bin/bash
-# Issue 10, after the jobs: for every finished job under runs/table1-v5/<family>/ whose files
-# are not here yet, copy its small files (config.json, run.json, metrics.jsonl; no checkpoints),
-# run protocol 3 (inference-time selection) on the MCEP families, and `mcep choose` on its final
-# checkpoint; then `make results`. Safe to run again: it skips what is done. Run it from the
-# repository root, beside the jobs, e.g. `nice bash results/table1-v5/finish.sh`.
+# Issue 10, after the jobs: for every job under runs/table1-v5/<family>/ that is over (finished,
+# or stopped by the divergence guard on every seed, whose records up to there are its result:
+# results/job_state.py) and whose files are not here yet, copy its small files (config.json,
+# run.json, metrics.jsonl; no checkpoints); on the finished jobs of the MCEP families, run
+# protocol 3 (inference-time selection) and `mcep choose` on the final checkpoint; then `make
+# results`. Safe to run again: it skips what is done. Run it from the repository root, beside
+# the jobs, e.g. `nice bash results/table1-v5/finish.sh`.
 #   MCEP=...  the mcep command (default .venv/bin/mcep)
 set -e
 # The jobs ran XLA on one CPU thread (README): evaluate and choose on that count too.
@@ -13,14 +15,15 @@ R=results/table1-v5
 for d in runs/table1-v5/*/*/; do
   d=${d%/}; fam=$(basename "$(dirname "$d")"); job=$(basename "$d")
   [ -f "$d/config.json" ] && [ ! -e "$d/.claim" ] || continue
-  steps=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['steps'])" "$d/config.json")
-  [ -f "$d/checkpoints/step_$(printf %09d "$steps").npz" ] || continue   # not finished
+  state=$(python3 results/job_state.py "$d")   # finished, diverged or unfinished
+  [ "$state" != unfinished ] || continue
   if [ ! -f "$R/$fam/$job/metrics.jsonl" ]; then
     mkdir -p "$R/$fam/$job"
     cp "$d/config.json" "$d/run.json" "$d/metrics.jsonl" "$R/$fam/$job/"
     echo "$fam/$job: small files"
   fi
   case $fam in *-mcep) ;; *) continue ;; esac
+  [ "$state" = finished ] || continue   # every seed diverged: no final policy to evaluate
   ds=${job#dataset=}; ds=${ds%%__*}; seed=${job##*seeds=}
   inf=$R/inference/${ds}__${fam}__seeds=$seed.jsonl
   if [ ! -f "$inf" ]; then

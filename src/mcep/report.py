@@ -82,6 +82,22 @@ def diverged_note(rows: list[dict]) -> str:
     return "Diverged, left out of every mean: " + "; ".join(parts) + "."
 
 
+def episodes_phrase(rows: list[dict]) -> str:
+    """ "10 episodes per evaluation" (or "1-10 ..." where runs differ), read from the rows."""
+    found = sorted({r["episodes"] for r in rows if "policy" in r and "episodes" in r})
+    if not found:
+        return "episodes per evaluation: not recorded"
+    if found == [1]:
+        return "1 episode per evaluation"
+    span = str(found[0]) if len(found) == 1 else f"{found[0]}-{found[-1]}"
+    return f"{span} episodes per evaluation"
+
+
+def reference_sources(rows: list[dict]) -> list[str]:
+    """The distinct reference-score sources the evaluation rows name, sorted."""
+    return sorted({str(r["reference_scores"]) for r in rows if r.get("reference_scores")})
+
+
 def score_summary(rows: list[dict]) -> list[dict]:
     """Per policy (role, strength): mean +- standard error over seeds of the last evaluation's
     normalised score (or return, without reference scores), and of each seed's best one.

@@ -22,8 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
+from mcep.envs.scores import DATASET_SOURCE
 from mcep.experiments.table1 import cell, dataset_label, final_step, scores
-from mcep.report import diverged_seeds, markdown_table, mean_stderr, read_metrics
+from mcep.report import (
+    diverged_seeds,
+    episodes_phrase,
+    markdown_table,
+    mean_stderr,
+    read_metrics,
+    reference_sources,
+)
 
 KINDS = ("medium", "medium-replay", "medium-expert")
 # The paper's Humanoid-v2 datasets: (trajectories, transitions, mean return).
@@ -234,13 +242,16 @@ def write_comparison(root: Path) -> list[Path]:
     jobs = load_jobs(root)
     steps = sorted({final_step(r) for r in jobs.values()} - {None})
     seeds = {k: len({r["seed"] for r in v if "policy" in r}) for k, v in jobs.items()}
+    every = [r for rows in jobs.values() for r in rows]
+    refs = "Humanoid-v5 and its own reference scores (random and our expert SAC policy)"
+    if reference_sources(every) not in ([], [DATASET_SOURCE]):
+        refs = "Humanoid-v5; reference scores: " + "; ".join(reference_sources(every))
     budget = (
         f"Budget: last evaluation at update(s) {steps or '-'} (the paper: 1M); seeds per cell: "
-        f"{min(seeds.values(), default=0)}-{max(seeds.values(), default=0)} (the paper: 5); 10 "
-        "episodes per evaluation; Humanoid-v5 and its own reference scores (random and our "
-        "expert SAC policy), not comparable to the paper's Humanoid-v2 numbers except in "
-        "direction. CRR-Argmax: `mcep evaluate --select argmax` (50 candidates drawn from the "
-        "CRR policy) on the final checkpoint."
+        f"{min(seeds.values(), default=0)}-{max(seeds.values(), default=0)} (the paper: 5); "
+        f"{episodes_phrase(every)}; {refs}, not comparable to the paper's Humanoid-v2 numbers "
+        "except in direction. CRR-Argmax: `mcep evaluate --select argmax` (50 candidates drawn "
+        "from the CRR policy) on the final checkpoint."
     )
     what = "Cells: mean +- standard error over seeds (their number in brackets)."
     text = "\n\n".join(

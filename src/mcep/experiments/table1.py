@@ -8,9 +8,9 @@ claim-by-claim verdicts; nothing in them is typed by hand, and running it twice 
 bytes.
 
 What a row is: the normalised score (the dataset file's own v5 reference scores) of one
-policy, 10 episodes per evaluation; *last* = the final evaluation, *best* = each seed's best
-evaluation (optimistic); mean +- standard error over the seeds that have it; a seed that
-diverged is left out and named.
+policy, over an evaluation's episodes (10 in the sweeps); *last* = the final evaluation,
+*best* = each seed's best evaluation (optimistic); mean +- standard error over the seeds that
+have it; a seed that diverged is left out and named.
 """
 
 from __future__ import annotations
@@ -21,7 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from mcep.report import diverged_seeds, markdown_table, mean_stderr, read_metrics
+from mcep.envs.scores import DATASET_SOURCE
+from mcep.report import (
+    diverged_seeds,
+    episodes_phrase,
+    markdown_table,
+    mean_stderr,
+    read_metrics,
+    reference_sources,
+)
 
 DATASETS = [
     f"{env}-{kind}-v5"
@@ -255,7 +263,10 @@ def plot_curves(fams: dict, path: Path) -> None:
                     mine = [
                         r
                         for r in rows
-                        if r.get("policy") == role and r["strength"] == s and r["seed"] not in gone
+                        if r.get("policy") == role
+                        and r["strength"] == s
+                        and r["seed"] not in gone
+                        and r.get(metric) is not None  # no Q probe: no Q curve
                     ]
                     steps = sorted({r["step"] for r in mine})
                     if not steps:
@@ -367,12 +378,21 @@ def budget_note(fams: dict) -> str:
         for d, rows in fams[fam].items()
     }
     low, high = (min(seeds.values()), max(seeds.values())) if seeds else (0, 0)
+    every = [r for fam in fams.values() for rows in fam.values() for r in rows]
     return (
         f"Budget: last evaluation at update(s) {sorted(steps) or '-'} (the paper: 1M); seeds per "
-        f"dataset and family: {low}-{high}"
-        " (the paper: 5); 10 episodes per evaluation; reference scores: each v5 dataset's own "
-        "(random and expert SAC policies on the v5 environment), not D4RL v2's."
+        f"dataset and family: {low}-{high} (the paper: 5); {episodes_phrase(every)}; "
+        f"{reference_phrase(reference_sources(every))}"
     )
+
+
+def reference_phrase(sources: list[str]) -> str:
+    if sources == [DATASET_SOURCE]:
+        return (
+            "reference scores: each v5 dataset's own (random and expert SAC policies on the v5 "
+            "environment), not D4RL v2's."
+        )
+    return "reference scores: " + ("; ".join(sources) or "none (raw returns)") + "."
 
 
 def write_all(root: str | Path = "results/table1-v5") -> list[Path]:
