@@ -385,14 +385,17 @@ def make_dataset(
             part = rollout_rows(env_id, pol, n, seed, _TAGS[role], progress, f"{name} ({role})")
             parts.append(cut_at_last_episode(part) if role == "medium" else part)
             metas[role] = _policy_meta(arrays, info)
-        rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        # one key at a time, dropping the parts' arrays as they are joined: 2M Humanoid rows
+        # would otherwise be held twice (about 13 GB at the peak)
+        medium_rows = int(parts[0]["observations"].shape[0])
+        rows = {k: np.concatenate([p.pop(k) for p in parts]) for k in list(parts[0])}
         metadata.update(
             algorithm="SAC",
             training_step=np.array([metas[r]["training_step"] for r in ("medium", "expert")]),
             policy_return=np.array([metas[r]["policy_return"] for r in ("medium", "expert")]),
             policies="medium,expert",
             policy=" then ".join(metas[r]["policy"] for r in ("medium", "expert")),
-            medium_rows=int(parts[0]["observations"].shape[0]),
+            medium_rows=medium_rows,
             policy_weights={r: metas[r]["policy_weights"] for r in ("medium", "expert")},
             policy_sha256=",".join(metas[r]["policy_sha256"] for r in ("medium", "expert")),
         )
