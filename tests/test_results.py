@@ -128,6 +128,7 @@ def test_awac_and_stable_q_jobs_fill_their_columns_and_a_diverged_job_is_over(
     assert "- plain TD3BC alpha 10 on hopper-medium-replay-v5: Q bounded" in claims
     assert "- plain TD3BC alpha 100 on hopper-medium-replay-v5: Q diverged (seed 0)" in claims
     assert "5-10 episodes per evaluation;" in claims  # the rows' own counts, not a typed one
+    assert (out / "stable-q.png").stat().st_size > 0
 
 
 def test_bench_tables_are_the_benchmarks_own_medians_and_ratios(tmp_path):

@@ -227,16 +227,66 @@ def plot_strengths(fams: dict, path: Path) -> None:
                 mark = {"marker": "s", "color": "tab:green" if ok else "tab:red"}
                 if v:
                     ax.plot([a], [np.mean(v)], ls="none", **mark)
+                else:  # every seed diverged: no score, a cross at the bottom
+                    ax.plot([a], [0.03], ls="none", marker="x", color="tab:red",
+                            transform=ax.get_xaxis_transform())  # fmt: skip
         ax.set_xscale("log")
         ax.set_title(d, fontsize=10)
         ax.grid(alpha=0.3)
     first_legend(axes.ravel(), fontsize=8)
     for ax in axes[1]:
-        ax.set_xlabel("alpha (evaluation policy; squares: plain TD3BC, green = Q bounded)")
+        ax.set_xlabel("alpha (evaluation policy; squares: plain TD3BC, green = Q bounded, red = "
+                      "a seed diverged, x: all)")  # fmt: skip
     for ax in axes[:, 0]:
         ax.set_ylabel("normalised score (last)")
     fig.tight_layout()
     fig.savefig(path, dpi=100, metadata={"Software": None})
+    plt.close(fig)
+
+
+STABLE_Q_DATASETS = ("hopper-medium-replay-v5", "walker2d-medium-replay-v5")
+
+
+def plot_stable_q(fams: dict, path: Path) -> None:
+    """Protocol 4's runs over training: each seed's score and the critic's mean Q on its
+    batches (the value the divergence guard watches), one colour per target alpha; a cross
+    where the guard stopped a seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(STABLE_Q_DATASETS), figsize=(11, 7), sharex=True)
+    colours = dict(
+        zip(STABLE_Q_ALPHAS, ("tab:blue", "tab:green", "tab:orange", "tab:red"), strict=True)
+    )
+    for j, d in enumerate(STABLE_Q_DATASETS):
+        for a in STABLE_Q_ALPHAS:
+            rows = fams["td3bc"].get((d, a), [])
+            gone = diverged_seeds(rows)
+            for k, seed in enumerate(sorted({r["seed"] for r in rows})):
+                label = f"alpha {a:g}" if k == 0 else None
+                mine = sorted((r for r in rows if r["seed"] == seed), key=lambda r: r["step"])
+                evals = [r for r in mine if r.get("policy") == "target"]
+                train = [r for r in mine if "q_mean" in r and "policy" not in r]
+                for ax, pts in (
+                    (axes[0, j], [(r["step"], r["normalized_score"]) for r in evals]),
+                    (axes[1, j], [(r["step"], r["q_mean"]) for r in train]),
+                ):
+                    if pts:
+                        ax.plot(*zip(*pts, strict=True), color=colours[a], lw=1, label=label)
+                if seed in gone and train:
+                    axes[1, j].plot([gone[seed]["step"]], [train[-1]["q_mean"]], marker="x",
+                                    color=colours[a], ls="none")  # fmt: skip
+        axes[0, j].set_title(f"plain TD3BC, {d}", fontsize=10)
+        axes[1, j].set_xlabel("updates")
+        for ax in axes[:, j]:
+            ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("normalised score")
+    axes[1, 0].set_ylabel("critic mean Q on its batches (x: diverged)")
+    first_legend(axes.ravel(), fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80, metadata={"Software": None})
     plt.close(fig)
 
 
@@ -442,4 +492,5 @@ def write_all(root: str | Path = "results/table1-v5") -> list[Path]:
         written.append(root / name)
     plot_strengths(fams, root / "strengths.png")
     plot_curves(fams, root / "curves.png")
-    return [*written, root / "strengths.png", root / "curves.png"]
+    plot_stable_q(fams, root / "stable-q.png")
+    return [*written, *(root / f for f in ("strengths.png", "curves.png", "stable-q.png"))]
