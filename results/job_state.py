@@ -1,12 +1,11 @@
 """Prints the state of one `mcep train` run directory, for the finish scripts beside it.
 
-    python3 results/job_state.py RUN_DIR   ->   finished | diverged | unfinished
+    .venv/bin/python results/job_state.py RUN_DIR   ->   finished | diverged | unfinished
 
-diverged: the divergence guard stopped every seed of the run (its metrics.jsonl has a
-"diverged" event for each), so the run is over, with no healthy final policy; its records up to
-there are its result. finished: the checkpoint of the last step exists. unfinished: anything
-else (running, or cut off and waiting to be resumed). Standard library only, so it runs outside
-the project's environment.
+diverged: the divergence guard stopped every seed of the run (``mcep.report.diverged_seeds``
+finds a "diverged" event for each in its metrics.jsonl), so the run is over, with no healthy
+final policy; its records up to there are its result. finished: the checkpoint of the last step
+exists. unfinished: anything else (running, or cut off and waiting to be resumed).
 """
 
 from __future__ import annotations
@@ -15,20 +14,16 @@ import json
 import sys
 from pathlib import Path
 
+from mcep.report import diverged_seeds, read_metrics
+
 
 def job_state(run: Path) -> str:
     config = json.loads((run / "config.json").read_text())
-    metrics = run / "metrics.jsonl"
-    gone = set()
-    if metrics.is_file():
-        for line in metrics.read_text().splitlines():
-            if '"diverged"' in line:
-                row = json.loads(line)
-                if row.get("event") == "diverged":
-                    gone.add(int(row["seed"]))
+    rows = read_metrics(run / "metrics.jsonl") if (run / "metrics.jsonl").is_file() else []
     seeds = {int(s) for s in config["seeds"]}
-    if seeds and seeds <= gone:
+    if seeds and seeds <= set(diverged_seeds(rows)):
         return "diverged"  # even when the last chunk wrote the last checkpoint
+    # the name mcep.checkpoint.checkpoint_path gives (that module would import JAX)
     if (run / "checkpoints" / f"step_{int(config['steps']):09d}.npz").is_file():
         return "finished"
     return "unfinished"

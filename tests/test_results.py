@@ -76,13 +76,6 @@ def _load_job_state():
     return module.job_state
 
 
-def _table1_job(root, name, config, rows):
-    job = root / name
-    job.mkdir(parents=True)
-    (job / "config.json").write_text(json.dumps(config))
-    (job / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-
-
 def test_awac_and_stable_q_jobs_fill_their_columns_and_a_diverged_job_is_over(
     hopper_random, tmp_path
 ):
@@ -110,10 +103,10 @@ def test_awac_and_stable_q_jobs_fill_their_columns_and_a_diverged_job_is_over(
         for lam, score in ((1.4, 20.0), (1.0, 31.0), (0.6, 44.0))
     ]
     evals = [{**r, "episodes": 10} for r in evals]
-    _table1_job(out / "awac-mcep", "a", {"algo": "awac-mcep", "dataset": ds}, evals)
+    _write_job(out / "awac-mcep" / "a", {"algo": "awac-mcep", "dataset": ds}, evals)
     bounded = [{**_row(20, 0, "target", 10.0, 25.0, 0.0), "episodes": 5}]
     config = {"algo": "td3bc", "dataset": ds, "alpha_target": 10.0, "steps": 20, "seeds": [0]}
-    _table1_job(out / "td3bc", "b", config, bounded)
+    _write_job(out / "td3bc" / "b", config, bounded)
     assert job_state(out / "td3bc" / "b") == "unfinished"  # no checkpoint of its last step
 
     assert main(["results", "--root", str(tmp_path / "results")]) == 0
@@ -196,14 +189,17 @@ def _row(step, seed, policy, strength, score, ret, name="alpha"):
             "strength_name": name, "normalized_score": score, "return_mean": ret}  # fmt: skip
 
 
-def _job(root, name, algo, kind, rows):
-    job = root / name
+def _write_job(job, config, rows):
+    """A job folder as the finish scripts copy it, with hand-made rows."""
     job.mkdir(parents=True)
-    config = {"algo": algo, "dataset": f"data/humanoid-{kind}-v5.hdf5"}
     (job / "config.json").write_text(json.dumps(config))
     (job / "run.json").write_text("{}")
     (job / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
     return job
+
+
+def _job(root, name, algo, kind, rows):
+    return _write_job(root / name, {"algo": algo, "dataset": f"data/humanoid-{kind}-v5.hdf5"}, rows)
 
 
 def test_humanoid_comparison_cells_and_the_papers_finding(tmp_path):

@@ -7,15 +7,17 @@
 # paper's CRR-Argmax) into inference/<job>.jsonl. Then `make results`.
 # Safe to run again: it skips what is done. Run it from the repository root.
 #   MCEP=...  the mcep command (default .venv/bin/mcep)
+#   PY=...    the Python that has mcep (default .venv/bin/python)
 set -e
 # The jobs ran XLA on one CPU thread (README): evaluate and choose on that count too.
 export PJRT_NPROC=${PJRT_NPROC:-1}
 M=${MCEP:-.venv/bin/mcep}
+PY=${PY:-.venv/bin/python}
 R=results/humanoid-v5
 for d in runs/humanoid-v5/*/; do
   d=${d%/}; job=$(basename "$d")
   [ -f "$d/config.json" ] && [ ! -e "$d/.claim" ] || continue
-  state=$(python3 results/job_state.py "$d")   # finished, diverged or unfinished
+  state=$("$PY" results/job_state.py "$d")   # finished, diverged or unfinished
   [ "$state" != unfinished ] || continue
   if [ ! -f "$R/$job/metrics.jsonl" ]; then
     mkdir -p "$R/$job"

@@ -7,15 +7,17 @@
 # results`. Safe to run again: it skips what is done. Run it from the repository root, beside
 # the jobs, e.g. `nice bash results/table1-v5/finish.sh`.
 #   MCEP=...  the mcep command (default .venv/bin/mcep)
+#   PY=...    the Python that has mcep (default .venv/bin/python)
 set -e
 # The jobs ran XLA on one CPU thread (README): evaluate and choose on that count too.
 export PJRT_NPROC=${PJRT_NPROC:-1}
 M=${MCEP:-.venv/bin/mcep}
+PY=${PY:-.venv/bin/python}
 R=results/table1-v5
 for d in runs/table1-v5/*/*/; do
   d=${d%/}; fam=$(basename "$(dirname "$d")"); job=$(basename "$d")
   [ -f "$d/config.json" ] && [ ! -e "$d/.claim" ] || continue
-  state=$(python3 results/job_state.py "$d")   # finished, diverged or unfinished
+  state=$("$PY" results/job_state.py "$d")   # finished, diverged or unfinished
   [ "$state" != unfinished ] || continue
   if [ ! -f "$R/$fam/$job/metrics.jsonl" ]; then
     mkdir -p "$R/$fam/$job"

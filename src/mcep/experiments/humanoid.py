@@ -243,9 +243,10 @@ def write_comparison(root: Path) -> list[Path]:
     steps = sorted({final_step(r) for r in jobs.values()} - {None})
     seeds = {k: len({r["seed"] for r in v if "policy" in r}) for k, v in jobs.items()}
     every = [r for rows in jobs.values() for r in rows]
+    sources = reference_sources(every)
     refs = "Humanoid-v5 and its own reference scores (random and our expert SAC policy)"
-    if reference_sources(every) not in ([], [DATASET_SOURCE]):
-        refs = "Humanoid-v5; reference scores: " + "; ".join(reference_sources(every))
+    if sources not in ([], [DATASET_SOURCE]):
+        refs = "Humanoid-v5; reference scores: " + "; ".join(sources)
     budget = (
         f"Budget: last evaluation at update(s) {steps or '-'} (the paper: 1M); seeds per cell: "
         f"{min(seeds.values(), default=0)}-{max(seeds.values(), default=0)} (the paper: 5); "
