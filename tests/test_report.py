@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mcep.cli import main
-from mcep.report import mean_stderr, score_summary
+from mcep.report import episodes_phrase, mean_stderr, score_summary, span_phrase, steps_phrase
 
 
 def eval_row(step, seed, policy, strength, score):
@@ -104,3 +104,19 @@ def test_table_refuses_two_runs_of_one_cell(tmp_path, capsys):
     b = _fake_run(tmp_path, "b", "td3bc-mcep", "data/x.hdf5", ROWS)
     assert main(["table", str(a), str(b)]) == 2
     assert "a second run of" in capsys.readouterr().err
+
+
+def test_budget_phrases_name_one_value_once():
+    assert span_phrase([2, 2]) == "2"
+    assert span_phrase([3, 1, 2]) == "1-3"
+    assert span_phrase([]) == "-"
+    assert steps_phrase([300000, 300000]) == "update 300000"
+    assert steps_phrase([300000, 100000]) == "updates 100000, 300000"
+    assert steps_phrase(set()) == "-"
+    rows = [
+        {"policy": "target", "episodes": 10},
+        {"policy": "evaluation", "episodes": 5},
+        {"step": 1},
+    ]
+    assert episodes_phrase(rows) == "5-10 episodes per evaluation"
+    assert episodes_phrase(rows[:1]) == "10 episodes per evaluation"

@@ -89,8 +89,23 @@ def episodes_phrase(rows: list[dict]) -> str:
         return "episodes per evaluation: not recorded"
     if found == [1]:
         return "1 episode per evaluation"
-    span = str(found[0]) if len(found) == 1 else f"{found[0]}-{found[-1]}"
-    return f"{span} episodes per evaluation"
+    return f"{span_phrase(found)} episodes per evaluation"
+
+
+def span_phrase(values) -> str:
+    """ "3" when every value is 3, "1-3" when they range from 1 to 3, "-" when there are none."""
+    found = sorted(set(values))
+    if not found:
+        return "-"
+    return str(found[0]) if len(found) == 1 else f"{found[0]}-{found[-1]}"
+
+
+def steps_phrase(steps) -> str:
+    """ "update 300000" or "updates 100000, 300000" (the final steps of the runs), "-" if none."""
+    found = sorted(set(steps))
+    if not found:
+        return "-"
+    return ("update " if len(found) == 1 else "updates ") + ", ".join(str(s) for s in found)
 
 
 def reference_sources(rows: list[dict]) -> list[str]:

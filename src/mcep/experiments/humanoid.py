@@ -31,6 +31,8 @@ from mcep.report import (
     mean_stderr,
     read_metrics,
     reference_sources,
+    span_phrase,
+    steps_phrase,
 )
 
 KINDS = ("medium", "medium-replay", "medium-expert")
@@ -248,8 +250,8 @@ def write_comparison(root: Path) -> list[Path]:
     if sources not in ([], [DATASET_SOURCE]):
         refs = "Humanoid-v5; reference scores: " + "; ".join(sources)
     budget = (
-        f"Budget: last evaluation at update(s) {steps or '-'} (the paper: 1M); seeds per cell: "
-        f"{min(seeds.values(), default=0)}-{max(seeds.values(), default=0)} (the paper: 5); "
+        f"Budget: last evaluation at {steps_phrase(steps)} (the paper: 1M); seeds per cell: "
+        f"{span_phrase(seeds.values())} (the paper: 5); "
         f"{episodes_phrase(every)}; {refs}, not comparable to the paper's Humanoid-v2 numbers "
         "except in direction. CRR-Argmax: `mcep evaluate --select argmax` (50 candidates drawn "
         "from the CRR policy) on the final checkpoint."

@@ -29,6 +29,8 @@ from mcep.report import (
     mean_stderr,
     read_metrics,
     reference_sources,
+    span_phrase,
+    steps_phrase,
 )
 
 DATASETS = [
@@ -427,11 +429,10 @@ def budget_note(fams: dict) -> str:
         for fam in ("td3bc-mcep", "awac-mcep")
         for d, rows in fams[fam].items()
     }
-    low, high = (min(seeds.values()), max(seeds.values())) if seeds else (0, 0)
     every = [r for fam in fams.values() for rows in fam.values() for r in rows]
     return (
-        f"Budget: last evaluation at update(s) {sorted(steps) or '-'} (the paper: 1M); seeds per "
-        f"dataset and family: {low}-{high} (the paper: 5); {episodes_phrase(every)}; "
+        f"Budget: last evaluation at {steps_phrase(steps)} (the paper: 1M); seeds per dataset "
+        f"and family: {span_phrase(seeds.values())} (the paper: 5); {episodes_phrase(every)}; "
         f"{reference_phrase(reference_sources(every))}"
     )
 
