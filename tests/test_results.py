@@ -252,3 +252,43 @@ def test_humanoid_datasets_beside_the_papers(tmp_path):
     text = path.read_text()
     assert "| medium | 1200 | 1000000 | 1900.0 | 31.2 | 1500.0 | 2488 | 1000000 | 1972.8 |" in text
     assert "| medium-replay | - | - | - | - | - | 3008 | 502000 | 830.2 |" in text
+
+
+def test_progress_counts_committed_jobs_and_their_follow_ups(tmp_path):
+    from mcep.experiments.progress import write_progress
+
+    sweeps = tmp_path / "configs" / "sweeps"
+    sweeps.mkdir(parents=True)
+    (sweeps / "table1-v5-awac.toml").write_text(
+        'out = "runs/table1-v5/awac-mcep"\n[train]\nalgo = "awac-mcep"\nsteps = 20\n'
+        'lambda_eval = [0.6]\n[grid]\ndataset = ["data/hopper-medium-v5.hdf5"]\n'
+        "seeds = [[0], [1], [2], [3]]\n"
+    )
+    results = tmp_path / "results"
+    fam = results / "table1-v5" / "awac-mcep"
+    for seed in (0, 1):  # finished; only seed 0 has both follow-ups
+        rows = [_row(10, seed, "target", 1.0, 5.0, 50.0), _row(20, seed, "target", 1.0, 6.0, 60.0)]
+        _write_job(fam / f"dataset=hopper-medium-v5__seeds={seed}", {}, rows)
+    inference = results / "table1-v5" / "inference"
+    inference.mkdir()
+    (inference / "hopper-medium-v5__awac-mcep__seeds=0.jsonl").write_text("{}\n")
+    for seed in (0, 1):
+        choose = (
+            results
+            / "choose"
+            / "table1-v5"
+            / "awac-mcep"
+            / f"dataset=hopper-medium-v5__seeds={seed}"
+        )
+        choose.mkdir(parents=True)
+        (choose / "choose.json").write_text("{}")
+    diverged = [_row(10, 2, "target", 1.0, 5.0, 50.0), {"step": 12, "seed": 2, "event": "diverged"}]
+    _write_job(fam / "dataset=hopper-medium-v5__seeds=2", {}, diverged)
+
+    text = write_progress(results, sweeps).read_text()
+    row = "| issue 10, protocol 2: AWAC-MCEP, three evaluation strengths | 4 | 2 | 1 | 1 | 1 of 2 |"
+    assert row in text
+    assert "table1-v5-td3bc.toml" not in text  # sweep files that are not there are left out
+    waiting = text.split("## Jobs not committed yet")[1]
+    assert "`dataset=hopper-medium-v5__seeds=3`" in waiting
+    assert "seeds=0`" not in waiting and "seeds=2`" not in waiting

@@ -34,6 +34,7 @@ def regenerate(root: Path) -> list[Path]:
     from mcep.experiments.bench_tables import write_bench_tables
     from mcep.experiments.choose_tally import write_tally
     from mcep.experiments.humanoid import write_comparison, write_dataset_table
+    from mcep.experiments.progress import write_progress
     from mcep.experiments.table1 import write_all
     from mcep.report import read_metrics, write_report
 
@@ -52,6 +53,9 @@ def regenerate(root: Path) -> list[Path]:
         written += write_comparison(root / "humanoid-v5")
     if (root / "choose" / "table1-v5").is_dir():
         written.append(write_tally(root / "choose" / "table1-v5", "results/choose/table1-v5"))
+    progress = write_progress(root, root.resolve().parent / "configs" / "sweeps")
+    if progress is not None:
+        written.append(progress)
     return written
 
 
