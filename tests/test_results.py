@@ -292,3 +292,61 @@ def test_progress_counts_committed_jobs_and_their_follow_ups(tmp_path):
     waiting = text.split("## Jobs not committed yet")[1]
     assert "`dataset=hopper-medium-v5__seeds=3`" in waiting
     assert "seeds=0`" not in waiting and "seeds=2`" not in waiting
+
+
+def test_selection_claim_keeps_families_apart_and_pairs_seeds(tmp_path):
+    from mcep.experiments.table1 import inference_table, load_inference, selection_claim
+
+    inference = tmp_path / "inference"
+    inference.mkdir()
+
+    def rec(seed, policy, strength, method, score):
+        return {"seed": seed, "policy": policy, "strength": strength, "normalized_score": score,
+                "selection": {"method": method}}  # fmt: skip
+
+    for seed in (0, 1):
+        td3 = [
+            rec(seed, "target", 2.5, "none", 40.0 + seed),
+            rec(seed, "target", 2.5, "argmax", 50.0 + seed),
+        ]
+        td3 += [
+            rec(seed, "evaluation", 10.0, "none", 60.0 + seed),
+            rec(seed, "evaluation", 1.0, "none", 1.0),
+        ]
+        awac = [
+            rec(seed, "target", 1.0, "none", 30.0),
+            rec(seed, "target", 1.0, "softmax", 31.0 + 2 * seed),
+        ]
+        awac += [
+            rec(seed, "evaluation", 0.6, "none", 32.0),
+            rec(seed, "evaluation", 1.0, "none", 99.0),
+        ]
+        for family, recs in (("td3bc-mcep", td3), ("awac-mcep", awac)):
+            path = inference / f"hopper-medium-v5__{family}__seeds={seed}.jsonl"
+            path.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+    records = load_inference(tmp_path)
+    lines = selection_claim(records)
+    # TD3BC: argmax on the target +10 on both seeds (helps); MCEP +20 beats it
+    assert (
+        "- td3bc-mcep hopper-medium-v5 target 2.5 + argmax: +10.0 +- 0.0 points over 2 seeds "
+        "(helps)" in lines
+    )
+    assert any(
+        "td3bc-mcep hopper-medium-v5: MCEP (evaluation 10) - target = +20.0" in x
+        and "MCEP gains more" in x
+        for x in lines
+    )
+    # AWAC: softmax on the target +1 / +3: mean +2 +- 1 (adds little); MCEP +2 does not beat it
+    assert (
+        "- awac-mcep hopper-medium-v5 target 1 + softmax: +2.0 +- 1.0 points over 2 seeds "
+        "(adds little)" in lines
+    )
+    assert any("awac-mcep hopper-medium-v5" in x and "does as well or better" in x for x in lines)
+    assert lines[-1].startswith(
+        "- verdict: selection adds little (under 5 points either way) in 1 of 2 cases"
+    )
+    assert "in 1 of 2 dataset(s)" in lines[-1]
+    # "evaluation 1" of the two families stays in two rows (1.0 and 99.0, not their mix)
+    table = inference_table(records)
+    assert "| hopper-medium-v5 | td3bc-mcep | evaluation 1 | 1.0 +- 0.0 (2) |" in table
+    assert "| hopper-medium-v5 | awac-mcep | evaluation 1 | 99.0 +- 0.0 (2) |" in table

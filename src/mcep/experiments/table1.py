@@ -163,35 +163,118 @@ def ablation_table(fams: dict) -> str:
 
 
 def load_inference(root: Path) -> list[dict]:
+    """Every record of ``inference/<dataset>__<family>__seeds=<s>.jsonl``, with its dataset
+    and family (the file name's) added."""
     rows = []
     for path in sorted((root / "inference").glob("*.jsonl")):
+        dataset, family = path.stem.split("__")[:2]
         for line in path.read_text().splitlines():
-            rec = json.loads(line)
-            rec["dataset"] = path.stem.split("__")[0]
-            rows.append(rec)
+            rows.append({**json.loads(line), "dataset": dataset, "family": family})
     return rows
 
 
 METHODS = ("none", "argmax", "softmax")
+SELECTION_SMALL = 5.0  # normalised points: a selection that moves a score less "adds little"
 
 
-def inference_groups(records: list[dict]) -> dict[tuple, list[float]]:
-    """(dataset, policy, strength, selection method) -> the seeds' normalised scores."""
-    groups: dict = defaultdict(list)
+def inference_groups(records: list[dict]) -> dict[tuple, dict[int, float]]:
+    """(family, dataset, policy, strength, selection method) -> seed -> normalised score."""
+    groups: dict = defaultdict(dict)
     for r in records:
         method = (r.get("selection") or {}).get("method", "none")
-        groups[(r["dataset"], r["policy"], r["strength"], method)].append(r["normalized_score"])
+        key = (r["family"], r["dataset"], r["policy"], r["strength"], method)
+        groups[key][r["seed"]] = r["normalized_score"]
     return dict(groups)
 
 
 def inference_table(records: list[dict]) -> str:
     groups = inference_groups(records)
-    keys = sorted({k[:3] for k in groups})
+    keys = sorted({k[:4] for k in groups}, key=lambda k: (k[1], k[0], k[2], k[3]))
     rows = [
-        [d, f"{role} {s:g}", *(cell(groups.get((d, role, s, m), [])) for m in METHODS)]
-        for d, role, s in keys
+        [
+            d,
+            fam,
+            f"{role} {s:g}",
+            *(cell(list(groups.get((fam, d, role, s, m), {}).values())) for m in METHODS),
+        ]
+        for fam, d, role, s in keys
     ]
-    return markdown_table(["dataset", "policy", *METHODS], rows)
+    return markdown_table(["dataset", "family", "policy", *METHODS], rows)
+
+
+def paired_gain(
+    after: dict[int, float], before: dict[int, float]
+) -> tuple[float, float, int] | None:
+    """Mean +- standard error of after - before over the seeds both have (None if none)."""
+    seeds = sorted(set(after) & set(before))
+    if not seeds:
+        return None
+    m, se = mean_stderr([after[k] - before[k] for k in seeds])
+    return m, se, len(seeds)
+
+
+def gain_verdict(m: float, se: float, n: int) -> str:
+    if abs(m) < SELECTION_SMALL:
+        return "adds little"
+    if n < 2:
+        return ("helps" if m > 0 else "hurts") + " on one seed, no error bar"
+    if m - 2 * se > 0:
+        return "helps"
+    return "hurts" if m + 2 * se < 0 else "within noise"
+
+
+def selection_claim(inference: list[dict]) -> list[str]:
+    """Claim (iv) on the target and the paper's evaluation policy of each family: what argmax /
+    softmax selection adds to each, and whether MCEP (evaluation policy, no selection) gains
+    more over the target than selection on the target does (the paper's section 5.4)."""
+    groups = inference_groups(inference)
+    lines, small, cases, mcep_more, compared = [], 0, 0, 0, 0
+    for name_t, name_e in (("TD3BC", "TD3BC-MCEP"), ("AWAC", "AWAC-MCEP")):
+        fam, role_t, s_t = TABLE1[name_t]
+        _, role_e, s_e = TABLE1[name_e]
+        for d in sorted({k[1] for k in groups if k[0] == fam}):
+            base_t = groups.get((fam, d, role_t, s_t, "none"), {})
+            base_e = groups.get((fam, d, role_e, s_e, "none"), {})
+            sel_gains = []
+            for role, s, base in ((role_t, s_t, base_t), (role_e, s_e, base_e)):
+                for method in ("argmax", "softmax"):
+                    g = paired_gain(groups.get((fam, d, role, s, method), {}), base)
+                    if g is None:
+                        continue
+                    m, se, n = g
+                    verdict = gain_verdict(m, se, n)
+                    cases += 1
+                    small += verdict == "adds little"
+                    if role == role_t:
+                        sel_gains.append((m, method))
+                    spread = f" +- {se:.1f}" if n > 1 else ""
+                    seeds = f"{n} seeds" if n > 1 else "1 seed"
+                    lines.append(
+                        f"- {fam} {d} {role} {s:g} + {method}: {m:+.1f}{spread} points over "
+                        f"{seeds} ({verdict})"
+                    )
+            g_mcep = paired_gain(base_e, base_t)
+            if g_mcep is not None and sel_gains:
+                best, method = max(sel_gains)
+                compared += 1
+                mcep_more += g_mcep[0] > best
+                who = (
+                    "MCEP gains more"
+                    if g_mcep[0] > best
+                    else "selection on the target does as well or better"
+                )
+                lines.append(
+                    f"- {fam} {d}: MCEP (evaluation {s_e:g}) - target = {g_mcep[0]:+.1f}; "
+                    f"target + {method} - target = {best:+.1f}: {who}"
+                )
+    if cases:
+        lines.append(
+            f"- verdict: selection adds little (under {SELECTION_SMALL:g} points either way) in "
+            f"{small} of {cases} cases; MCEP gains more over the target than selection on the "
+            f"target in {mcep_more} of {compared} dataset(s). Every evaluation strength: "
+            "inference.md."
+        )
+    return lines
 
 
 def first_legend(axes, **kw) -> None:
@@ -409,15 +492,7 @@ def claims(fams: dict, inference: list[dict]) -> str:
     if not inference:
         lines.append("Not run yet (protocol 3).")
     else:
-        groups = inference_groups(inference)
-        for d, role, s in sorted({k[:3] for k in groups}):
-            base = groups.get((d, role, s, "none"), [])
-            for method in ("argmax", "softmax"):
-                sel = groups.get((d, role, s, method), [])
-                if base and sel:
-                    gain = float(np.mean(sel) - np.mean(base))
-                    verdict = "adds little" if abs(gain) < 5 else ("helps" if gain > 0 else "hurts")
-                    lines.append(f"- {d} {role} {s:g}, {method}: {gain:+.1f} points ({verdict})")
+        lines += selection_claim(inference)
     return "\n".join(lines) + "\n"
 
 
