@@ -52,6 +52,18 @@ def test_table1_cells_are_the_runs_last_scores(results_tree, capsys):
     claims = (root / "table1-v5" / "claims.md").read_text()
     assert "td3bc-mcep hopper-medium-v5: evaluation - target" in claims
     assert "over 2 seeds (paired)" in claims and "Not run yet (protocol 3)." in claims
+    diff = np.array([last[("evaluation", 10.0, k)] - last[("target", 2.5, k)] for k in (0, 1)])
+    m, se = diff.mean(), diff.std(ddof=1) / np.sqrt(2)
+    counts = [int(m - 2 * se > 0), int(m - 2 * se <= 0 < m), int(m <= 0)]
+    assert (
+        f"- verdict (td3bc-mcep): supported (mean - 2 standard errors > 0) on {counts[0]} of 1 "
+        f"dataset(s), within noise on {counts[1]}, not supported on {counts[2]}"
+    ) in claims
+    means = {
+        a: np.mean([last[("evaluation", a, k)] for k in (0, 1)]) for a in (1, 2.5, 10, 30, 100)
+    }
+    interior = int(max(means, key=means.get) not in (1, 100))
+    assert f"- verdict: an interior alpha^e is best on {interior} of 1 dataset(s)" in claims
     strengths = (root / "table1-v5" / "strengths.md").read_text()
     assert strengths.count("(2)") == 6  # the target and five evaluation strengths
 

@@ -444,16 +444,24 @@ def claims(fams: dict, inference: list[dict]) -> str:
     lines.append("## (i) The evaluation policy beats the target policy")
     if not per:
         lines.append("Not enough runs yet (needs 2 or more seeds of a dataset).")
+    verdicts: dict = defaultdict(list)
     for fam, d, m, se, clear, n in per:
         verdict = "supported" if clear else ("not supported" if m <= 0 else "within noise")
+        verdicts[fam].append(verdict)
         lines.append(
             f"- {fam} {d}: evaluation - target = {m:+.1f} +- {se:.1f} over {n} seeds "
             f"(paired): {verdict}"
         )
+    for fam, found in verdicts.items():
+        lines.append(
+            f"- verdict ({fam}): supported (mean - 2 standard errors > 0) on "
+            f"{found.count('supported')} of {len(found)} dataset(s), within noise on "
+            f"{found.count('within noise')}, not supported on {found.count('not supported')}"
+        )
     # (ii) milder helps up to a point, then hurts
     lines.append("")
     lines.append("## (ii) Milder evaluation strengths help up to a point, then hurt")
-    found = False
+    found, interiors = False, []
     for d in DATASETS:
         rows = fams["td3bc-mcep"].get(d, [])
         pts = [(a, scores(rows, "evaluation", a)) for a in TD3BC_EVAL]
@@ -467,8 +475,14 @@ def claims(fams: dict, inference: list[dict]) -> str:
             lines.append(
                 f"- {d} (TD3BC-MCEP, last score by alpha^e: {listed}): best {best[0]:g}, {verdict}"
             )
+            interiors.append(interior)
     if not found:
         lines.append("Not enough runs yet.")
+    else:
+        lines.append(
+            f"- verdict: an interior alpha^e is best on {sum(interiors)} of {len(interiors)} "
+            "dataset(s) (mean over seeds, no error bars: read strengths.md)"
+        )
     # (iii) a mild target constraint destabilises Q
     lines.append("")
     lines.append("## (iii) A mild target constraint destabilises Q on some datasets")
