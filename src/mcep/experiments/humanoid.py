@@ -23,7 +23,14 @@ from pathlib import Path
 import numpy as np
 
 from mcep.envs.scores import DATASET_SOURCE
-from mcep.experiments.table1 import cell, dataset_label, final_step, scores
+from mcep.experiments.table1 import (
+    cell,
+    dataset_label,
+    final_step,
+    first_legend,
+    mark_empty,
+    scores,
+)
 from mcep.report import (
     diverged_seeds,
     episodes_phrase,
@@ -231,10 +238,8 @@ def plot_curves(jobs: dict, path: Path) -> None:
         ax.set_xlabel("updates")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("return (mean +- s.e. over seeds)")
-    for ax in axes:
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
-            break
+    first_legend(axes, fontsize=7)
+    mark_empty(axes)
     fig.tight_layout()
     fig.savefig(path, dpi=90, metadata={"Software": None})
     plt.close(fig)

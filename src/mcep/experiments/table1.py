@@ -277,6 +277,14 @@ def selection_claim(inference: list[dict]) -> list[str]:
     return lines
 
 
+def mark_empty(axes) -> None:
+    """ "no runs yet" on each of ``axes`` that has nothing drawn (a panel waiting for its jobs)."""
+    for ax in axes:
+        if not ax.lines and not ax.collections:
+            ax.text(0.5, 0.5, "no runs yet", transform=ax.transAxes, ha="center", va="center",
+                    color="0.5")  # fmt: skip
+
+
 def first_legend(axes, **kw) -> None:
     """A legend on the first of ``axes`` that has labelled lines (none if none has)."""
     for ax in axes:
@@ -291,7 +299,7 @@ def plot_strengths(fams: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7), sharex=True)
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7), sharex=True, layout="constrained")
     for ax, d in zip(axes.ravel(), DATASETS, strict=True):
         rows = fams["td3bc-mcep"].get(d, [])
         pts = [(a, scores(rows, "evaluation", a)) for a in TD3BC_EVAL]
@@ -319,12 +327,16 @@ def plot_strengths(fams: dict, path: Path) -> None:
         ax.set_title(d, fontsize=10)
         ax.grid(alpha=0.3)
     first_legend(axes.ravel(), fontsize=8)
+    mark_empty(axes.ravel())
     for ax in axes[1]:
-        ax.set_xlabel("alpha (evaluation policy; squares: plain TD3BC, green = Q bounded, red = "
-                      "a seed diverged, x: all)")  # fmt: skip
+        ax.set_xlabel("alpha")
     for ax in axes[:, 0]:
         ax.set_ylabel("normalised score (last)")
-    fig.tight_layout()
+    fig.supxlabel(
+        "circles: TD3BC-MCEP's evaluation policy at alpha^e; squares: plain TD3BC at alpha "
+        "(green: Q bounded on every seed, red: a seed diverged; x: every seed diverged)",
+        fontsize=9,
+    )
     fig.savefig(path, dpi=100, metadata={"Software": None})
     plt.close(fig)
 
@@ -370,6 +382,7 @@ def plot_stable_q(fams: dict, path: Path) -> None:
     axes[0, 0].set_ylabel("normalised score")
     axes[1, 0].set_ylabel("critic mean Q on its batches (x: diverged)")
     first_legend(axes.ravel(), fontsize=8)
+    mark_empty(axes.ravel())
     fig.tight_layout()
     fig.savefig(path, dpi=80, metadata={"Software": None})
     plt.close(fig)
@@ -416,6 +429,9 @@ def plot_curves(fams: dict, path: Path) -> None:
                     ax.set_ylabel("score" if metric == "normalized_score" else "Q(s, pi(s))")
     first_legend(axes[0], fontsize=7)
     first_legend(axes[2], fontsize=7)
+    mark_empty(axes.ravel())
+    for ax in axes[-1]:
+        ax.set_xlabel("updates (mean over seeds)")
     fig.tight_layout()
     fig.savefig(path, dpi=80, metadata={"Software": None})
     plt.close(fig)
