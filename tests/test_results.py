@@ -124,11 +124,11 @@ def test_awac_and_stable_q_jobs_fill_their_columns_and_a_diverged_job_is_over(
     assert main(["results", "--root", str(tmp_path / "results")]) == 0
     (line,) = [ln for ln in (out / "table1.md").read_text().splitlines()
                if ln.startswith("| hopper-medium-replay-v5 |")]  # fmt: skip
-    assert line == "| hopper-medium-replay-v5 | - | - | 30.0 +- 0.0 (1) | 44.0 +- 0.0 (1) |"
+    assert line == "| hopper-medium-replay-v5 | - | - | 30.0 (1) | 44.0 (1) |"  # one seed: no error
     ablation = (out / "ablation.md").read_text()
-    assert "| - | - | - | 20.0 +- 0.0 (1) | 31.0 +- 0.0 (1) | 44.0 +- 0.0 (1) |" in ablation
+    assert "| - | - | - | 20.0 (1) | 31.0 (1) | 44.0 (1) |" in ablation
     strengths = (out / "strengths.md").read_text()
-    assert "| - | 25.0 +- 0.0 (1) Q bounded | - | - Q diverged (seed 0) |" in strengths
+    assert "| - | 25.0 (1) Q bounded | - | - Q diverged (seed 0) |" in strengths
     claims = (out / "claims.md").read_text()
     assert "- plain TD3BC alpha 10 on hopper-medium-replay-v5: Q bounded" in claims
     assert "- plain TD3BC alpha 100 on hopper-medium-replay-v5: Q diverged (seed 0)" in claims

@@ -261,7 +261,9 @@ def write_comparison(root: Path) -> list[Path]:
         "except in direction. CRR-Argmax: `mcep evaluate --select argmax` (50 candidates drawn "
         "from the CRR policy) on the final checkpoint."
     )
-    what = "Cells: mean +- standard error over seeds (their number in brackets)."
+    what = (
+        "Cells: mean +- standard error over seeds (their number in brackets; one seed: no error)."
+    )
     text = "\n\n".join(
         [
             "# The paper's Humanoid comparison on Humanoid-v5 datasets",

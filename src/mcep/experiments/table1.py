@@ -101,6 +101,8 @@ def cell(values: list[float]) -> str:
     if not values:
         return "-"
     m, se = mean_stderr(values)
+    if len(values) == 1:
+        return f"{m:.1f} (1)"  # one seed: no standard error to give
     return f"{m:.1f} +- {se:.1f} ({len(values)})"
 
 
@@ -558,7 +560,8 @@ def write_all(root: str | Path = "results/table1-v5") -> list[Path]:
     inference = load_inference(root)
     note = budget_note(fams)
     what = (
-        "Cells: normalised score, mean +- standard error over seeds (their number in brackets); "
+        "Cells: normalised score, mean +- standard error over seeds (their number in brackets; "
+        "one seed: no error); "
         "*average*: the mean over the datasets a column has (their number)."
     )
     files = {
