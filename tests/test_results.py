@@ -362,3 +362,24 @@ def test_selection_claim_keeps_families_apart_and_pairs_seeds(tmp_path):
     table = inference_table(records)
     assert "| hopper-medium-v5 | td3bc-mcep | evaluation 1 | 1.0 +- 0.0 (2) |" in table
     assert "| hopper-medium-v5 | awac-mcep | evaluation 1 | 99.0 +- 0.0 (2) |" in table
+
+
+def test_committed_tables_and_figures_are_what_the_raw_files_give(tmp_path):
+    """`make results` on the committed raw files writes the committed bytes: no table or figure
+    under results/ is stale or edited by hand (else: run `make results` and commit)."""
+    from pathlib import Path
+
+    from mcep.results import regenerate
+
+    repo = Path(__file__).resolve().parents[1]
+    shutil.copytree(repo / "results", tmp_path / "results")
+    shutil.copytree(repo / "configs" / "sweeps", tmp_path / "configs" / "sweeps")
+    written = regenerate(tmp_path / "results")
+    assert len(written) > 20  # every family of results was found
+    stale = [
+        str(p.relative_to(tmp_path))
+        for p in written
+        if not (repo / p.relative_to(tmp_path)).is_file()
+        or p.read_bytes() != (repo / p.relative_to(tmp_path)).read_bytes()
+    ]
+    assert not stale, f"stale against their raw files (run `make results`): {stale}"
