@@ -366,7 +366,9 @@ def test_selection_claim_keeps_families_apart_and_pairs_seeds(tmp_path):
 
 def test_committed_tables_and_figures_are_what_the_raw_files_give(tmp_path):
     """`make results` on the committed raw files writes the committed bytes: no table or figure
-    under results/ is stale or edited by hand (else: run `make results` and commit)."""
+    under results/ is stale or edited by hand (else: run `make results` and commit). Figures
+    are compared byte for byte under the matplotlib that drew them (mcep.results), the tables
+    always."""
     from pathlib import Path
 
     from mcep.results import regenerate
@@ -374,12 +376,20 @@ def test_committed_tables_and_figures_are_what_the_raw_files_give(tmp_path):
     repo = Path(__file__).resolve().parents[1]
     shutil.copytree(repo / "results", tmp_path / "results")
     shutil.copytree(repo / "configs" / "sweeps", tmp_path / "configs" / "sweeps")
+    import matplotlib
+
+    from mcep.results import FIGURES_MATPLOTLIB
+
     written = regenerate(tmp_path / "results")
     assert len(written) > 20  # every family of results was found
+    same_drawing = matplotlib.__version__ == FIGURES_MATPLOTLIB
     stale = [
         str(p.relative_to(tmp_path))
         for p in written
         if not (repo / p.relative_to(tmp_path)).is_file()
-        or p.read_bytes() != (repo / p.relative_to(tmp_path)).read_bytes()
+        or (
+            (same_drawing or p.suffix != ".png")
+            and p.read_bytes() != (repo / p.relative_to(tmp_path)).read_bytes()
+        )
     ]
     assert not stale, f"stale against their raw files (run `make results`): {stale}"

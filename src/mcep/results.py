@@ -8,6 +8,10 @@ from pathlib import Path
 
 import tyro
 
+# The matplotlib that drew the committed figures: `make results` with another version draws
+# the same figures in other PNG bytes (the tables do not depend on it).
+FIGURES_MATPLOTLIB = "3.11.2"
+
 
 @dataclass
 class ResultsConfig:
