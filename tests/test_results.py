@@ -393,3 +393,31 @@ def test_committed_tables_and_figures_are_what_the_raw_files_give(tmp_path):
         )
     ]
     assert not stale, f"stale against their raw files (run `make results`): {stale}"
+
+
+def test_plain_td3bc_at_the_target_alpha_comes_from_the_mcep_job(tmp_path):
+    """Protocol 4's alpha-2.5 column is the TD3BC-MCEP job's own target policy and critic
+    (plain TD3BC at 2.5, bitwise), seeds 0 and 1 only; a committed plain job would win."""
+    from mcep.experiments.table1 import load_family, strength_table, with_mcep_target
+
+    root = tmp_path / "table1-v5"
+    rows = []
+    for seed, score in ((0, 30.0), (1, 40.0), (2, 99.0)):
+        rows += [
+            {"step": 20, "seed": seed, "critic_loss": 1.0, "q_mean": 5.0, "eval_actor_loss": [0.0]},
+            _row(20, seed, "target", 2.5, score, 0.0),
+            _row(20, seed, "evaluation", 10.0, 77.0, 0.0),
+        ]
+    ds = "data/hopper-medium-replay-v5.hdf5"
+    _write_job(root / "td3bc-mcep" / "j", {"algo": "td3bc-mcep", "dataset": ds}, rows)
+    mcep = load_family(root, "td3bc-mcep")
+    plain = with_mcep_target({}, mcep)
+    got = plain[("hopper-medium-replay-v5", 2.5)]
+    assert {r["seed"] for r in got} == {0, 1}
+    assert all(r.get("policy") in (None, "target") and "eval_actor_loss" not in r for r in got)
+    line = next(ln for ln in strength_table({"td3bc-mcep": mcep, "td3bc": plain}).splitlines()
+                if ln.startswith("| hopper-medium-replay-v5 |"))  # fmt: skip
+    assert line.endswith("| 35.0 +- 5.0 (2) Q bounded | - | - | - |")
+    own = {("hopper-medium-replay-v5", 2.5): [_row(20, 0, "target", 2.5, 1.0, 0.0)]}
+    assert with_mcep_target(own, mcep) == own  # a plain job of its own is kept
+    assert ("walker2d-medium-replay-v5", 2.5) not in plain  # no MCEP job there yet

@@ -20,7 +20,10 @@ from mcep.report import diverged_seeds, markdown_table, read_metrics
 SWEEPS = [
     ("table1-v5-td3bc.toml", "issue 10, protocol 1: TD3BC-MCEP, five evaluation strengths"),
     ("table1-v5-awac.toml", "issue 10, protocol 2: AWAC-MCEP, three evaluation strengths"),
-    ("table1-v5-stable-q.toml", "issue 10, protocol 4: plain TD3BC, the stable-Q zone"),
+    (
+        "table1-v5-stable-q.toml",
+        "issue 10, protocol 4: plain TD3BC at 10 / 30 / 100 (2.5: protocol 1)",
+    ),
     ("humanoid-v5.toml", "issue 15: the Humanoid comparison"),
 ]
 

@@ -48,6 +48,8 @@ TABLE1 = {
 TD3BC_EVAL = (1.0, 2.5, 10.0, 30.0, 100.0)
 AWAC_EVAL = (1.4, 1.0, 0.6)  # stricter, equal, milder (Figure 7)
 STABLE_Q_ALPHAS = (2.5, 10.0, 30.0, 100.0)
+STABLE_Q_DATASETS = ("hopper-medium-replay-v5", "walker2d-medium-replay-v5")
+STABLE_Q_SEEDS = (0, 1)
 
 
 def dataset_label(config: dict) -> str:
@@ -68,6 +70,28 @@ def load_family(root: Path, family: str) -> dict[str, list[dict]]:
             key = (key, float(config["alpha_target"]))
         found[key] += read_metrics(job.parent / "metrics.jsonl")
     return dict(found)
+
+
+def with_mcep_target(plain: dict, mcep: dict) -> dict:
+    """Protocol 4's plain TD3BC at alpha 2.5, from protocol 1: TD3BC-MCEP's target policy at
+    target alpha 2.5 *is* plain TD3BC at 2.5, bitwise (its critic and target actor never read
+    the evaluation policies; tests/test_plugin_identity.py), so the protocol-1 job of each
+    stable-Q dataset gives its seeds 0 and 1: the critic's training rows, the target's
+    evaluations and any divergence event. A committed plain job at 2.5 is used instead."""
+    a = TABLE1["TD3BC"][2]
+    out = dict(plain)
+    for d in STABLE_Q_DATASETS:
+        rows = mcep.get(d, [])
+        if (d, a) in out or not rows:
+            continue
+        if {r["strength"] for r in rows if r.get("policy") == "target"} != {a}:
+            continue  # not the protocol-1 target alpha
+        out[(d, a)] = [
+            {k: v for k, v in r.items() if k != "eval_actor_loss"}
+            for r in rows
+            if r.get("seed") in STABLE_Q_SEEDS and r.get("policy") in (None, "target")
+        ]
+    return out
 
 
 def scores(
@@ -343,9 +367,6 @@ def plot_strengths(fams: dict, path: Path) -> None:
     plt.close(fig)
 
 
-STABLE_Q_DATASETS = ("hopper-medium-replay-v5", "walker2d-medium-replay-v5")
-
-
 def plot_stable_q(fams: dict, path: Path) -> None:
     """Protocol 4's runs over training: each seed's score and the critic's mean Q on its
     batches (the value the divergence guard watches), one colour per target alpha; a cross
@@ -557,6 +578,7 @@ def write_all(root: str | Path = "results/table1-v5") -> list[Path]:
     """Regenerate every table and figure of ``root`` from its raw files."""
     root = Path(root)
     fams = {f: load_family(root, f) for f in ("td3bc-mcep", "awac-mcep", "td3bc")}
+    fams["td3bc"] = with_mcep_target(fams["td3bc"], fams["td3bc-mcep"])
     inference = load_inference(root)
     note = budget_note(fams)
     what = (
@@ -576,8 +598,10 @@ def write_all(root: str | Path = "results/table1-v5") -> list[Path]:
         "strengths.md": (
             "# Score against the evaluation strength (Figure 5), and the stable-Q zone",
             f"{strength_table(fams)}\n\nTD3BC-MCEP runs: target alpha 2.5, every alpha^e in one "
-            "run. Plain TD3BC columns: separate runs at that alpha, with whether the divergence "
-            f"guard caught any seed.\n\n{note}",
+            "run. Plain TD3BC columns: separate runs at that alpha (seeds 0 1), with whether the "
+            "divergence guard caught any seed; at alpha 2.5 (the protocol-1 target alpha), the "
+            "TD3BC-MCEP job's own target policy and critic, seeds 0 1, which are plain TD3BC "
+            f"at 2.5 bitwise.\n\n{note}",
         ),
         "ablation.md": (
             "# Stricter, equal and milder evaluation constraints (Figure 7)",
