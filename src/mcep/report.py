@@ -74,6 +74,13 @@ def diverged_seeds(rows: list[dict]) -> dict[int, dict]:
     return {r["seed"]: r for r in rows if r.get("event") == "diverged"}
 
 
+def every_seed_diverged(rows: list[dict], seeds) -> bool:
+    """Whether the divergence guard stopped every one of ``seeds`` (a run that is then over,
+    with no healthy final policy); False for no seeds."""
+    seeds = {int(s) for s in seeds}
+    return bool(seeds) and seeds <= set(diverged_seeds(rows))
+
+
 def diverged_note(rows: list[dict]) -> str:
     found = diverged_seeds(rows)
     if not found:

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mcep.experiments.table1 import final_step
-from mcep.report import diverged_seeds, markdown_table, read_metrics
+from mcep.experiments.table1 import final_step, inference_name
+from mcep.report import every_seed_diverged, markdown_table, read_metrics
 
 # (sweep file under configs/sweeps, what it is for)
 SWEEPS = [
@@ -33,7 +33,7 @@ def committed_state(folder: Path, steps: int, seeds) -> str:
     if not (folder / "metrics.jsonl").is_file():
         return "not yet"
     rows = read_metrics(folder / "metrics.jsonl")
-    if set(seeds) <= set(diverged_seeds(rows)):
+    if every_seed_diverged(rows, seeds):
         return "diverged"
     return "finished" if final_step(rows) == steps else "cut short"
 
@@ -43,10 +43,11 @@ def follow_up_files(results: Path, out: Path, job) -> list[Path]:
     run = job.config.run
     family, name = out.name, job.name
     if out.parent.name == "table1-v5" and family.endswith("-mcep"):
-        dataset = Path(run.dataset).stem
-        seeds = "-".join(str(s) for s in run.seeds)
         return [
-            results / "table1-v5" / "inference" / f"{dataset}__{family}__seeds={seeds}.jsonl",
+            results
+            / "table1-v5"
+            / "inference"
+            / inference_name(Path(run.dataset).stem, family, run.seeds),
             results / "choose" / "table1-v5" / family / name / "choose.json",
         ]
     if out.name == "humanoid-v5" and job.config.algo == "crr":

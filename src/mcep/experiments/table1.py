@@ -188,6 +188,11 @@ def ablation_table(fams: dict) -> str:
     return markdown_table(header, rows)
 
 
+def inference_name(dataset: str, family: str, seeds) -> str:
+    """The file that protocol 3 writes for one job (results/table1-v5/finish.sh names it so)."""
+    return f"{dataset}__{family}__seeds={'-'.join(str(s) for s in seeds)}.jsonl"
+
+
 def load_inference(root: Path) -> list[dict]:
     """Every record of ``inference/<dataset>__<family>__seeds=<s>.jsonl``, with its dataset
     and family (the file name's) added."""
