@@ -253,6 +253,28 @@ def test_humanoid_comparison_cells_and_the_papers_finding(tmp_path):
     assert (root / "curves.png").is_file()
 
 
+def test_humanoid_finding_is_provisional_until_every_method_has_run(tmp_path):
+    from mcep.experiments.humanoid import COLUMNS, finding, load_jobs
+
+    root = tmp_path / "humanoid-v5"
+    mcep = [_row(20, 0, "target", 0.5, 30.0, 300.0), _row(20, 0, "evaluation", 3.0, 60.0, 600.0)]
+    _job(root, "mcep0", "td3bc-mcep", "medium", mcep)
+    _job(root, "td3bc0", "td3bc", "medium", [_row(20, 0, "target", 1.0, 45.0, 450.0)])
+    text = finding(load_jobs(root))
+    # TD3BC-MCEP (60) is highest of what ran, but three methods are still to come
+    assert "supported so far; not run yet: 10%-BC, CRR, CRR-Argmax, IQL." in text
+    algos = {algo for label, (algo, _) in COLUMNS.items() if label not in ("TD3BC", "TD3BC-MCEP")}
+    for algo in sorted(algos):
+        rows = [_row(20, 0, "target", 1.0, 10.0, 100.0, "beta")]
+        _job(root, f"{algo}0", algo, "medium", rows)
+    (root / "inference").mkdir()
+    rec = {"seed": 0, "policy": "target", "strength": 1.0, "normalized_score": 20.0,
+           "return_mean": 200.0, "selection": {"method": "argmax"}}  # fmt: skip
+    (root / "inference" / "crr0.jsonl").write_text(json.dumps(rec) + "\n")
+    text = finding(load_jobs(root))
+    assert "TD3BC-MCEP 60.0 +- 0.0): supported." in text
+
+
 def test_humanoid_datasets_beside_the_papers(tmp_path):
     from mcep.experiments.humanoid import write_dataset_table
 

@@ -193,14 +193,15 @@ def finding(jobs: dict) -> str:
         if "TD3BC-MCEP" not in means or len(means) < 2:
             lines.append(f"- humanoid-{kind}-v5: not run yet (no verdict).")
             continue
+        missing = [k for k in COLUMNS if k not in means and k != "TD3BC-MCEP target"]
         best = max(means, key=lambda k: means[k][0])
         m, se = means["TD3BC-MCEP"]
         others = ", ".join(f"{k} {v[0]:.1f} +- {v[1]:.1f}" for k, v in means.items())
-        missing = [k for k in COLUMNS if k not in means and k != "TD3BC-MCEP target"]
         if best == "TD3BC-MCEP":
             rival = max((k for k in means if k != best), key=lambda k: means[k][0])
             overlap = m - se <= means[rival][0] + means[rival][1]
-            verdict = "supported" + (
+            # provisional while a method is missing (one already above it settles "not supported")
+            verdict = ("supported so far" if missing else "supported") + (
                 f" in the mean, within one standard error of {rival}" if overlap else ""
             )
         else:
