@@ -326,6 +326,25 @@ def test_strength_flags_and_defaults():
     assert [s.strength for s in iql.slots] == [3.0, 10.0]
 
 
+@pytest.mark.parametrize("algo", ["iql", "iql-mcep"])
+def test_iql_state_normalisation_is_off_by_default_and_reaches_the_data(algo):
+    from mcep.engine import prepare_data
+
+    ds = hand_made_dataset()
+    for argv, on in ([], False), (["--normalize-states"], True):
+        cfg = parse_train(algo, ["--dataset", "d.hdf5", *argv])
+        base = build_agent(cfg.algo, cfg.params).base
+        assert base.uses_state_normalization is on
+        prepared = prepare_data(ds, base.uses_state_normalization, False, None)
+        obs = prepared.arrays[0]
+        if on:  # standardised with the dataset's mean and std + 1e-3
+            std = ds.observations.std(axis=0) + 1e-3
+            want = (ds.observations - ds.observations.mean(axis=0)) / std
+            np.testing.assert_allclose(obs, want, rtol=1e-5, atol=1e-6)
+        else:
+            np.testing.assert_array_equal(obs, ds.observations.astype(np.float32))
+
+
 # ----------------------------------------------------------------------------------------------
 # learning on tiny tasks, and determinism
 

@@ -14,8 +14,8 @@ Policy: Gaussian with a state-independent log-std (clipped to [-5, 2]) around ta
 log-likelihood of the raw data action (no tanh squashing of the distribution); deployment is
 the mean. Defaults are the official MuJoCo locomotion config: (256, 256) networks, lr 3e-4,
 expectile 0.7, beta 3, tau 0.005, no dropout, actor lr on a cosine decay to 0 over the run,
-rewards scaled by 1000 / (max - min episode return), no state normalisation, orthogonal
-sqrt(2) init with zero bias on every layer.
+rewards scaled by 1000 / (max - min episode return), no state normalisation (optional here:
+``normalize_states``), orthogonal sqrt(2) init with zero bias on every layer.
 
 One deliberate difference: the official code takes the policy step between the V and the Q
 steps, so its AWR weights see the target critic before this update's soft update. Here the
@@ -99,6 +99,11 @@ class IQLConfig(DecayFromRun):
     reward_scale: bool = True
     """Hopper/HalfCheetah/Walker2d: rewards x 1000 / (max - min episode return), as the
     official code does."""
+    normalize_states: bool = False
+    """Standardise observations with the dataset's mean and std (+1e-3), for training and
+    evaluation. Off in the official code; on where raw observation scales differ by orders of
+    magnitude: Humanoid-v5's contact forces reach thousands, and IQL on raw Humanoid-v5
+    states stays at a fallen humanoid's return (results/humanoid-v5/checks/)."""
 
 
 @dataclass(frozen=True)
@@ -226,6 +231,7 @@ def make_awr_algorithm(
     beta_target: float,
     scales_rewards: bool,
     config,
+    normalize_states: bool = False,
 ) -> Algorithm:
     """IQL-style learner: V fit to min target-Q by ``value_objective(Q_t - V)`` (per sample,
     averaged), twin Q fit by ``td_objective(Q - y)`` (averaged per critic, summed over both),
@@ -331,6 +337,7 @@ def make_awr_algorithm(
         deploy_params=lambda state, actor: actor,
         act=act,
         scales_rewards=scales_rewards,
+        uses_state_normalization=normalize_states,
         # The target critics: the Q that V and the AWR weights are computed from.
         critic_params=lambda state: state.critic_target,
         q_value=lambda critic, obs, actions: critic_net.apply(critic, obs, actions).min(axis=0),
@@ -357,4 +364,5 @@ def make_iql(cfg: IQLConfig) -> Algorithm:
         beta_target=cfg.beta_target,
         scales_rewards=cfg.reward_scale,
         config=cfg,
+        normalize_states=cfg.normalize_states,
     )
