@@ -253,6 +253,36 @@ def test_humanoid_comparison_cells_and_the_papers_finding(tmp_path):
     assert (root / "curves.png").is_file()
 
 
+def test_humanoid_state_check_sets_raw_beside_standardised_iql(tmp_path):
+    from mcep.experiments.humanoid import write_comparison
+
+    root = tmp_path / "humanoid-v5"
+    iql = {"algo": "iql", "dataset": "data/humanoid-medium-v5.hdf5", "expectile": 0.6,
+           "beta_target": 1.0, "steps": 300}  # fmt: skip
+    raw = [_row(10, 0, "target", 1.0, 3.0, 300.0, "beta"), {"step": 15, "seed": 0}]
+    _write_job(root / "checks" / "iql-states" / "raw", {**iql, "seeds": [0]}, raw)
+    norm = [_row(10, 0, "target", 1.0, 9.0, 900.0, "beta"), _row(20, 0, "target", 1.0, 12.5,
+            1250.0, "beta")]  # fmt: skip
+    _write_job(root / "iql-norm0", {**iql, "seeds": [0], "normalize_states": True}, norm)
+    other = [_row(10, 1, "target", 1.0, 50.0, 5000.0, "beta")]  # another seed: not compared
+    _write_job(root / "iql-norm1", {**iql, "seeds": [1], "normalize_states": True}, other)
+    written = write_comparison(root)
+    page = root / "checks" / "iql-raw-states.md"
+    assert page in written
+    text = page.read_text()
+    assert "| update | (1) raw states | (2) standardised states |" in text
+    assert "| 10 | 300 (3.0) | 900 (9.0) |" in text
+    assert "| 20 |  | 1250 (12.5) |" in text
+    assert "5000" not in text
+    assert (
+        "(1) `humanoid-v5/checks/iql-states/raw`: humanoid-medium-v5, seed 0, expectile 0.6, "
+        "beta 1, 300 updates asked, last logged update 15" in text
+    )
+    # no check committed: no page
+    (root / "checks" / "iql-states" / "raw" / "config.json").unlink()
+    assert page not in write_comparison(root)
+
+
 def test_humanoid_finding_is_provisional_until_every_method_has_run(tmp_path):
     from mcep.experiments.humanoid import COLUMNS, finding, load_jobs
 
