@@ -278,6 +278,17 @@ def test_humanoid_state_check_sets_raw_beside_standardised_iql(tmp_path):
         "(1) `humanoid-v5/checks/iql-states/raw`: humanoid-medium-v5, seed 0, expectile 0.6, "
         "beta 1, 300 updates asked, last logged update 15" in text
     )
+    # the same page for CRR (no expectile), from its own folder
+    crr = {"algo": "crr", "dataset": "data/humanoid-medium-v5.hdf5", "beta_target": 1.0,
+           "steps": 30, "seeds": [0]}  # fmt: skip
+    _write_job(root / "checks" / "crr-states" / "raw", crr, [_row(10, 0, "target", 1.0, -1.0,
+               60.0, "beta")])  # fmt: skip
+    crr_page = root / "checks" / "crr-raw-states.md"
+    assert crr_page in write_comparison(root)
+    crr_text = crr_page.read_text()
+    assert crr_text.startswith("# CRR on raw and on standardised Humanoid-v5 states")
+    assert "| 10 | 60 (-1.0) |" in crr_text and "900" not in crr_text  # IQL's jobs stay out
+    assert "seed 0, beta 1, 30 updates asked, last logged update 10" in crr_text
     # no check committed: no page
     (root / "checks" / "iql-states" / "raw" / "config.json").unlink()
     assert page not in write_comparison(root)

@@ -103,7 +103,7 @@ class IQLConfig(DecayFromRun):
     """Standardise observations with the dataset's mean and std (+1e-3), for training and
     evaluation. Off in the official code; on where raw observation scales differ by orders of
     magnitude: Humanoid-v5's contact forces reach thousands, and IQL on raw Humanoid-v5
-    states stays at a fallen humanoid's return (results/humanoid-v5/checks/)."""
+    states stays flat near a do-nothing humanoid's return (results/humanoid-v5/checks/)."""
 
 
 @dataclass(frozen=True)

@@ -246,47 +246,60 @@ def plot_curves(jobs: dict, path: Path) -> None:
     plt.close(fig)
 
 
-STATE_CHECK = Path("checks") / "iql-states"  # under results/humanoid-v5/
+CHECKS = Path("checks")  # under results/humanoid-v5/: <algo>-states/<job>/ raw files
+_WHY_IQL = (
+    "Why the comparison's IQL jobs standardise observations (`--normalize-states`, dataset "
+    "mean and std + 1e-3), which the official IQL code does not: Humanoid-v5's contact-force "
+    "features (`cfrc_ext`; all zero in Humanoid-v2 under MuJoCo 2.x, openai/gym#1541) span a "
+    "range orders of magnitude wider than the other features (`obs-scale.json` beside this "
+    "file). Everything else is the comparison's IQL setting."
+)
+_WHY_CRR = (
+    "CRR (the MCEP paper's: raw states) against CRR on standardised observations "
+    "(`--normalize-states`) on Humanoid-v5, whose contact-force features span a range orders "
+    "of magnitude wider than the other features (`obs-scale.json` beside this file); "
+    "`crr-states/README.md` says what these runs are for."
+)
+# algo -> (its name, what the page is for)
+STATE_CHECKS = {"iql": ("IQL", _WHY_IQL), "crr": ("CRR", _WHY_CRR)}
 
 
-def state_check(root: Path) -> str | None:
-    """IQL on raw against standardised Humanoid-v5 states: the target policy's return at every
-    evaluation of each job under ``root/checks/iql-states/`` and of the comparison's own IQL
-    jobs on the same datasets and seeds (None: no check committed)."""
-    checks = [p.parent for p in sorted((root / STATE_CHECK).glob("*/config.json"))]
+def state_check(root: Path, algo: str) -> str | None:
+    """``algo`` on raw against standardised Humanoid-v5 states: the target policy's return at
+    every evaluation of each job under ``root/checks/<algo>-states/`` and of the comparison's
+    own ``algo`` jobs on the same datasets and seeds (None: no check committed)."""
+    name, why = STATE_CHECKS[algo]
+    checks = [p.parent for p in sorted((root / CHECKS / f"{algo}-states").glob("*/config.json"))]
     if not checks:
         return None
     configs = {job: json.loads((job / "config.json").read_text()) for job in checks}
     wanted = {(c["dataset"], tuple(c["seeds"])) for c in configs.values()}
     for path in sorted(root.glob("*/config.json")):
         c = json.loads(path.read_text())
-        if c["algo"] == "iql" and (c["dataset"], tuple(c["seeds"])) in wanted:
+        if c["algo"] == algo and (c["dataset"], tuple(c["seeds"])) in wanted:
             configs[path.parent] = c
-    labels, returns, last, notes = [], defaultdict(dict), {}, []
+    labels, returns, notes = [], defaultdict(dict), []
     for i, (job, c) in enumerate(configs.items(), 1):
         states = "standardised" if c.get("normalize_states") else "raw"
         label = f"({i}) {states} states"
         labels.append(label)
         rows = read_metrics(job / "metrics.jsonl")
-        last[label] = max((r["step"] for r in rows), default=0)
         for r in rows:
             if r.get("policy") == "target" and "return_mean" in r:
                 returns[r["step"]][label] = f"{r['return_mean']:.0f} ({r['normalized_score']:.1f})"
+        setting = "".join(
+            f", {key} {c[key]:g}" for key in ("expectile", "beta_target") if key in c
+        ).replace("beta_target", "beta")
         notes.append(
             f"({i}) `{job.relative_to(root.parent)}`: {dataset_label(c)}, seed "
-            f"{' '.join(map(str, c['seeds']))}, expectile {c['expectile']:g}, beta "
-            f"{c['beta_target']:g}, {c['steps']} updates asked, last logged update {last[label]}"
+            f"{' '.join(map(str, c['seeds']))}{setting}, {c['steps']} updates asked, last "
+            f"logged update {max((r['step'] for r in rows), default=0)}"
         )
     table = [[str(step), *(returns[step].get(k, "") for k in labels)] for step in sorted(returns)]
     text = "\n\n".join(
         [
-            "# IQL on raw and on standardised Humanoid-v5 states",
-            "Why the comparison's IQL jobs standardise observations (`--normalize-states`, "
-            "dataset mean and std + 1e-3), which the official IQL code does not: Humanoid-v5's "
-            "contact-force features (`cfrc_ext`; all zero in Humanoid-v2 under MuJoCo 2.x, "
-            "openai/gym#1541) span a range orders of magnitude wider than the other features "
-            "(`obs-scale.json` beside this file). Everything else is the comparison's IQL "
-            "setting. Cells: the target policy's mean return over the evaluation's episodes "
+            f"# {name} on raw and on standardised Humanoid-v5 states",
+            why + " Cells: the target policy's mean return over the evaluation's episodes "
             "(normalised score in brackets), by update.",
             markdown_table(["update", *labels], table),
             "\n".join(f"- {n}" for n in notes),
@@ -295,13 +308,15 @@ def state_check(root: Path) -> str | None:
     return text + "\n"
 
 
-def write_state_check(root: Path) -> list[Path]:
-    text = state_check(root)
-    if text is None:
-        return []
-    path = root / STATE_CHECK.parent / "iql-raw-states.md"
-    path.write_text(text)
-    return [path]
+def write_state_checks(root: Path) -> list[Path]:
+    written = []
+    for algo in STATE_CHECKS:
+        text = state_check(root, algo)
+        if text is not None:
+            path = root / CHECKS / f"{algo}-raw-states.md"
+            path.write_text(text)
+            written.append(path)
+    return written
 
 
 def write_comparison(root: Path) -> list[Path]:
@@ -342,4 +357,4 @@ def write_comparison(root: Path) -> list[Path]:
     )
     (root / "comparison.md").write_text(text + "\n")
     plot_curves(jobs, root / "curves.png")
-    return [root / "comparison.md", root / "curves.png", *write_state_check(root)]
+    return [root / "comparison.md", root / "curves.png", *write_state_checks(root)]
