@@ -316,6 +316,23 @@ def test_humanoid_finding_is_provisional_until_every_method_has_run(tmp_path):
     assert "TD3BC-MCEP 60.0 +- 0.0): supported." in text
 
 
+def test_humanoid_comparison_cautions_about_jobs_without_an_action_bound(tmp_path):
+    from mcep.experiments.humanoid import write_comparison
+
+    root = tmp_path / "humanoid-v5"
+    for seed in (0, 1):
+        _job(root, f"td3bc{seed}", "td3bc", "medium", [_row(20, seed, "target", 1.0, 45.0, 450.0)])
+    (root / "td3bc1" / "run.json").write_text(json.dumps({"action_bound": 0.4}))
+    write_comparison(root)
+    assert (
+        "**Caution: 1 of these jobs ran with every policy acting in [-1, 1]**"
+        in (root / "comparison.md").read_text()
+    )
+    (root / "td3bc0" / "run.json").write_text(json.dumps({"action_bound": 0.4}))
+    write_comparison(root)
+    assert "Caution" not in (root / "comparison.md").read_text()
+
+
 def test_humanoid_datasets_beside_the_papers(tmp_path):
     from mcep.experiments.humanoid import write_dataset_table
 

@@ -319,6 +319,16 @@ def write_state_checks(root: Path) -> list[Path]:
     return written
 
 
+def unscaled_jobs(root: Path) -> list[Path]:
+    """The comparison's jobs whose run.json records no ``action_bound``: run before mcep scaled
+    its policies to the environment's action bounds (all of [-1, 1], whatever the bounds)."""
+    found = []
+    for path in sorted(root.glob("*/run.json")):
+        if "action_bound" not in json.loads(path.read_text() or "{}"):
+            found.append(path.parent)
+    return found
+
+
 def write_comparison(root: Path) -> list[Path]:
     jobs = load_jobs(root)
     steps = sorted({final_step(r) for r in jobs.values()} - {None})
@@ -338,9 +348,21 @@ def write_comparison(root: Path) -> list[Path]:
     what = (
         "Cells: mean +- standard error over seeds (their number in brackets; one seed: no error)."
     )
+    unbounded = unscaled_jobs(root)
+    caution = (
+        f"**Caution: {len(unbounded)} of these jobs ran with every policy acting in [-1, 1]**, "
+        "while Humanoid-v5's actions are bounded at +-0.4 (the data's are; the environment "
+        "clips the rest): their run.json records no `action_bound`. The paper's code scales "
+        "its actors to the bounds, and TD3's smoothing noise (std 0.2, clip 0.5) is meant in "
+        "those units. Their numbers stand until the jobs are rerun with bounded policies; "
+        "read them with that in mind."
+        if unbounded
+        else ""
+    )
     text = "\n\n".join(
         [
             "# The paper's Humanoid comparison on Humanoid-v5 datasets",
+            *([caution] if caution else []),
             "## Normalised score, last evaluation",
             comparison_table(jobs, "last", "normalized_score"),
             "## Return, last evaluation (the paper's figure plots returns)",
