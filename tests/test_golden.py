@@ -7,6 +7,14 @@ Re-recorded since, each after a change meant to move its numbers to rounding onl
 the formulation it replaced by its own test: ``dql-mcep`` (issue 16's faster DQL; its losses,
 gradients and actions against the old formulation's: tests/test_dql.py; the old and new rows
 differ by at most 3.4e-6 relative).
+
+Bit for bit holds on one kind of CPU (``mcep.cores.cpu_kind``): XLA, numpy and MuJoCo round
+otherwise on another vector ISA. The rows above were recorded on the project's first machines
+(their kind was not recorded); ``golden/cpu/<kind>/`` holds the same runs recorded on another
+kind (``record.py --cpu-kind``, with code that gives the rows above on the first machines). A
+run must equal one of the recorded sets byte for byte where its kind has one, and elsewhere
+agree with the first rows to ``RTOL`` (rounding over 40 updates; a changed formula moves them
+by far more).
 """
 
 from __future__ import annotations
@@ -18,8 +26,49 @@ import pytest
 from golden.record import RUNS, TODAY_FLAGS, recorded_name, today_argv
 
 from mcep.cli import main
+from mcep.cores import cpu_kind
 
 GOLDEN = Path(__file__).parent / "golden"
+RTOL = 1e-3
+
+
+def numbers(line: str) -> list[float]:
+    """Every number of a metrics row, in order (None for a null)."""
+    out: list = []
+
+    def walk(x):
+        if isinstance(x, dict):
+            for k in sorted(x):
+                walk(x[k])
+        elif isinstance(x, list):
+            for v in x:
+                walk(v)
+        elif x is None or isinstance(x, int | float):
+            out.append(x)
+
+    walk(json.loads(line))
+    return out
+
+
+def rows_agree(got: list[str], want: list[str], rtol: float) -> str | None:
+    """None when every number agrees to ``rtol``; else the first disagreement."""
+    if len(got) != len(want):
+        return f"{len(got)} rows, recorded {len(want)}"
+    for i, (g, w) in enumerate(zip(got, want, strict=True)):
+        a, b = numbers(g), numbers(w)
+        if len(a) != len(b) or any((x is None) != (y is None) for x, y in zip(a, b, strict=True)):
+            return f"row {i}: other fields: {g} vs {w}"
+        for x, y in zip(a, b, strict=True):
+            if x is not None and abs(x - y) > rtol * max(abs(x), abs(y), 1e-6):
+                return f"row {i}: {x!r} vs recorded {y!r}"
+    return None
+
+
+def test_rows_agree_catches_a_changed_number():
+    row = '{"step": 20, "seed": 0, "critic_loss": 57.5606, "eval": [1.0, 2.0]}'
+    assert rows_agree([row], [row.replace("57.5606", "57.5607")], RTOL) is None
+    assert "57.6" in rows_agree([row.replace("57.5606", "57.6")], [row], RTOL)
+    assert rows_agree([row, row], [row], RTOL) == "2 rows, recorded 1"
 
 
 def test_every_recorded_run_has_todays_command():
@@ -33,7 +82,15 @@ def test_rows_equal_the_recorded_ones(name, hopper_random, tmp_path, capsys):
     assert main([*argv, "--out", str(out)]) == 0, capsys.readouterr().err
     header, *expected = (GOLDEN / f"{name}.jsonl").read_text().splitlines()
     assert recorded_name(json.loads(header)) == name
-    assert (out / "metrics.jsonl").read_text().splitlines() == expected
+    rows = (out / "metrics.jsonl").read_text().splitlines()
+    here = GOLDEN / "cpu" / cpu_kind() / f"{name}.jsonl"
+    if rows != expected and here.is_file():
+        kind_header, *kind_rows = here.read_text().splitlines()
+        assert recorded_name(json.loads(kind_header)) == name
+        assert rows == kind_rows  # this CPU kind's own recording, byte for byte
+    elif rows != expected:
+        # a kind with no rows of its own: the first rows, to rounding
+        assert rows_agree(rows, expected, RTOL) is None, rows_agree(rows, expected, RTOL)
     # and its record leaves nothing for the code to pick: every value resolved
     record = json.loads((out / "config.json").read_text())
     assert [k for k, v in record.items() if v is None] == [] and record["algo"] == name

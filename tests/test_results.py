@@ -501,3 +501,41 @@ def test_plain_td3bc_at_the_target_alpha_comes_from_the_mcep_job(tmp_path):
     own = {("hopper-medium-replay-v5", 2.5): [_row(20, 0, "target", 2.5, 1.0, 0.0)]}
     assert with_mcep_target(own, mcep) == own  # a plain job of its own is kept
     assert ("walker2d-medium-replay-v5", 2.5) not in plain  # no MCEP job there yet
+
+
+def test_jobs_on_a_remade_dataset_are_named(tmp_path):
+    """A job whose run.json read a dataset copy with other statistics than its card (remade on
+    another CPU kind) is named with both; one that read the card's copy is not."""
+    from mcep.experiments.table1 import remade_datasets, remade_note
+
+    cards = tmp_path / "datasets"
+    cards.mkdir()
+    card = {"episodes": 2003, "return_mean": 1435.1717, "transitions": 1000000}
+    (cards / "hopper-medium-v5.json").write_text(json.dumps(card))
+    root = tmp_path / "table1-v5"
+    for fam, job, episodes, mean in (
+        ("td3bc-mcep", "dataset=hopper-medium-v5__seeds=0", 2003, 1435.17173),
+        ("awac-mcep", "dataset=hopper-medium-v5__seeds=0", 2005, 1426.4991),
+        ("awac-mcep", "dataset=hopper-medium-v5__seeds=1", 2005, 1426.4991),
+    ):
+        d = root / fam / job
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps({"dataset": "data/hopper-medium-v5.hdf5"}))
+        facts = {"dataset": {"episodes": episodes, "return_mean": mean}}
+        (d / "run.json").write_text(json.dumps(facts))
+    remade = remade_datasets(root, cards)
+    assert remade == {
+        "hopper-medium-v5": {
+            "card": (2003, 1435.2),
+            "jobs": {
+                (2005, 1426.5): [
+                    "awac-mcep/dataset=hopper-medium-v5__seeds=0",
+                    "awac-mcep/dataset=hopper-medium-v5__seeds=1",
+                ]
+            },
+        }
+    }
+    note = remade_note(remade)
+    assert "card 2003 episodes, mean return 1435.2; this copy 2005 episodes, 1426.5" in note
+    assert "td3bc-mcep" not in note
+    assert remade_note({}) == ""

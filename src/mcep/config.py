@@ -27,6 +27,10 @@ class RunOptions:
     """D4RL HDF5 file, Minari directory or id."""
     env: str | None = None
     """Gymnasium environment to evaluate in (default: the dataset's own env id; recorded)."""
+    max_action: float | None = None
+    """Action bound b: every policy acts in [-b, b] in each dimension (default: the
+    environment's, which must then be that symmetric box; recorded). Actions sent to the
+    environment are still clipped to its own bounds."""
     steps: int = 1_000_000
     """Total number of gradient updates."""
     seeds: tuple[int, ...] = (0,)
@@ -172,6 +176,8 @@ def validate(cfg: TrainConfig) -> None:
             raise UserError(
                 f"--{name.replace('_', '-')} must be positive, got {getattr(run, name)}"
             )
+    if run.max_action is not None and not run.max_action > 0:
+        raise UserError(f"--max-action must be positive, got {run.max_action}")
     if run.q_bound is not None and not run.q_bound >= 0:
         raise UserError(f"--q-bound must be >= 0 (0: no bound), got {run.q_bound}")
     if run.keep_checkpoints < 1:

@@ -50,6 +50,28 @@ def xla_threads() -> int:
     return len(os.sched_getaffinity(0))
 
 
+# Widest first: the vector ISA that XLA's code generator (and numpy's and MuJoCo's kernels)
+# may target on x86. Their floats follow it: the same run on an AVX-512 machine and on an
+# AVX2-only one agrees to rounding, not bit for bit (a golden row, a dataset remade by SAC).
+_X86_ISAS = ("avx512f", "avx2", "avx", "sse4_2")
+
+
+def cpu_kind() -> str:
+    """The kind of CPU a run's numbers belong to besides XLA's thread count: the machine and its
+    widest vector ISA ("x86_64-avx512f", "x86_64-avx2", "aarch64"). Same seed, same kind,
+    same thread count: the same numbers; another kind agrees to rounding only."""
+    import platform
+
+    machine = platform.machine() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((ln.split(":", 1)[1].split() for ln in f if ln.startswith("flags")), [])
+    except OSError:
+        flags = []
+    isa = next((i for i in _X86_ISAS if i in flags), None)
+    return f"{machine}-{isa}" if isa else machine
+
+
 def default_xla_threads() -> None:
     """Fix XLA's CPU thread pool at XLA_THREADS_DEFAULT unless the user chose one (mcep's
     import does this, before anything starts JAX's CPU client)."""

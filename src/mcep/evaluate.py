@@ -35,7 +35,7 @@ class EvaluateConfig:
     """With --select argmax/softmax: candidate actions per observation."""
     noise_std: float = 0.05
     """With --select argmax/softmax and noise candidates: std of the Gaussian noise added to
-    the policy's action (then clipped to [-1, 1])."""
+    the policy's action (then clipped to the run's action bound)."""
     temperature: float = 1.0
     """With --select softmax: temperature of the softmax over Q."""
     candidate_mode: Literal["auto", "noise", "sample"] = "auto"
@@ -111,7 +111,7 @@ def main(argv: list[str]) -> int:
     if selection.method == "none":  # exactly what training-time evaluation deploys
         policy_fn, deploy = make_policy_fn(agent, mean, std), None
     else:
-        policy_fn = make_selecting_policy_fn(agent, mean, std, selection)
+        policy_fn = make_selecting_policy_fn(agent, mean, std, selection, cfg.run.max_action)
         deploy = functools.partial(selection_params, agent)
     returns = evaluate_states(
         agent,

@@ -97,23 +97,29 @@ def _ordered_layers(layers: dict) -> list[tuple[str, dict]]:
 # the deployed policy of each family, from its deploy parameters (numpy, one policy)
 
 
-def _actor_graph(g: Graph, family: str, params: dict, s: str) -> str:
+def _actor_graph(g: Graph, family: str, params: dict, s: str, max_action: float) -> str:
     p = params["params"]
     if family in DETERMINISTIC:
-        return g.op("Tanh", g.mlp(s, p["MLP_0"], "actor", "relu", activate_final=False))
-    h = g.mlp(s, p["MLP_0"], "actor", "relu", activate_final=True)
-    mean = g.dense(h, p["Dense_0"], "actor/mean")
-    # AWAC/CRR/CQL deploy tanh of the pre-squash mean; IQL/EQL's mean is tanh'd in the net.
-    return g.op("Tanh", mean)
+        a = g.op("Tanh", g.mlp(s, p["MLP_0"], "actor", "relu", activate_final=False))
+    else:
+        h = g.mlp(s, p["MLP_0"], "actor", "relu", activate_final=True)
+        mean = g.dense(h, p["Dense_0"], "actor/mean")
+        # AWAC/CRR/CQL deploy tanh of the pre-squash mean; IQL/EQL's mean is tanh'd in the net.
+        a = g.op("Tanh", mean)
+    if max_action != 1.0:  # every family: max_action * tanh(.)
+        a = g.op("Mul", a, g.const("max_action", np.float32(max_action)))
+    return a
 
 
-def _dql_graph(g: Graph, cfg, params: dict, s: str, obs_dim: int, act_dim: int) -> tuple[str, list]:
+def _dql_graph(
+    g: Graph, cfg, params: dict, s: str, obs_dim: int, act_dim: int, max_action: float
+) -> tuple[str, list]:
     """The reverse chain for N candidates per state and the configured pick; returns the
     action and the extra graph inputs (noise, gumbel)."""
     import jax.numpy as jnp
     from onnx import TensorProto, helper
 
-    from mcep.algos.dql import MAX_ACTION, make_schedule
+    from mcep.algos.dql import make_schedule
     from mcep.nets import TorchMLP, sinusoidal_embedding
 
     steps = cfg.timesteps
@@ -133,7 +139,7 @@ def _dql_graph(g: Graph, cfg, params: dict, s: str, obs_dim: int, act_dim: int) 
     chain = g.op("Reshape", noise, g.const("shape_chain", [steps + 1, -1, act_dim]))
     x = g.op("Gather", chain, g.const("idx_0", np.asarray(0, np.int64)), axis=0)
     rows = g.op("Shape", x, start=0, end=1)
-    lim_lo, lim_hi = g.const("-max_action", -MAX_ACTION), g.const("max_action", MAX_ACTION)
+    lim_lo, lim_hi = g.const("-max_action", -max_action), g.const("max_action", max_action)
     time_mlp = TorchMLP((2 * cfg.t_dim, cfg.t_dim))
     for i in range(steps - 1, -1, -1):
         # The time features depend on the step only: computed here by the net's own layers.
@@ -201,8 +207,10 @@ def build_model(
     action_low: np.ndarray,
     action_high: np.ndarray,
     metadata: dict | None = None,
+    max_action: float = 1.0,
 ):
-    """The ONNX model of one deployed policy (``params``: its deploy parameters as numpy)."""
+    """The ONNX model of one deployed policy (``params``: its deploy parameters as numpy;
+    ``max_action``: the run's action bound, what its policies scale their actions to)."""
     import onnx
     from onnx import TensorProto, helper
 
@@ -212,10 +220,10 @@ def build_model(
     s = g.op("Div", s, g.const("obs_std", obs_std))
     inputs = [helper.make_tensor_value_info("observations", TensorProto.FLOAT, ["batch", obs_dim])]
     if algo_family == "dql":
-        a, extra = _dql_graph(g, cfg, params, s, obs_dim, act_dim)
+        a, extra = _dql_graph(g, cfg, params, s, obs_dim, act_dim, max_action)
         inputs += extra
     elif algo_family in (*DETERMINISTIC, *TANH_GAUSSIAN, *GAUSSIAN):
-        a = _actor_graph(g, algo_family, params, s)
+        a = _actor_graph(g, algo_family, params, s, max_action)
     else:
         raise UserError(f"no ONNX export for {algo_family} (supported: {', '.join(FAMILIES)})")
     # np.clip(a, low, high), as the rollout sends actions to the environment.
@@ -241,14 +249,15 @@ def build_model(
 FAMILIES = (*DETERMINISTIC, *TANH_GAUSSIAN, *GAUSSIAN, "dql")
 
 
-def deploy_description(family: str, cfg: Any) -> str:
+def deploy_description(family: str, cfg: Any, max_action: float = 1.0) -> str:
     """What the exported graph computes, in words (policy.json's ``deploy``)."""
+    b = "" if max_action == 1.0 else f"{max_action:g} "  # the run's action bound
     if family in DETERMINISTIC:
-        return "tanh(MLP(s)): the deterministic actor"
+        return f"{b}tanh(MLP(s)): the deterministic actor"
     if family in TANH_GAUSSIAN:
-        return "tanh(mean(s)): the tanh-Gaussian actor's mode, as mcep deploys it"
+        return f"{b}tanh(mean(s)): the tanh-Gaussian actor's mode, as mcep deploys it"
     if family in GAUSSIAN:
-        return "mean(s): the Gaussian actor's (tanh'd) mean, as mcep deploys it"
+        return f"mean(s): the Gaussian actor's ({b}tanh'd) mean, as mcep deploys it"
     if cfg.eval_selection == "sample":
         return f"one draw of the {cfg.timesteps}-step reverse diffusion chain, noise as input"
     pick = (
@@ -387,7 +396,8 @@ def export_policy(
         "strength_name": agent.base.strength_name,
         "seed": seed,
         "step": step,
-        "deploy": deploy_description(family, cfg.params),
+        "deploy": deploy_description(family, cfg.params, cfg.run.max_action),
+        "max_action": cfg.run.max_action,
         "state_normalization": bool(agent.base.uses_state_normalization),
         "inputs": input_description(family, cfg.params, facts["obs_dim"], facts["act_dim"]),
         "outputs": {"actions": {"shape": ["batch", int(facts["act_dim"])], "dtype": "float32"}},
@@ -395,7 +405,9 @@ def export_policy(
         "mcep_version": __version__,
     }
     meta = {k: record[k] for k in ("algo", "env_id", "policy", "strength", "seed", "step")}
-    model = build_model(family, cfg.params, params, obs_mean, obs_std, low, high, meta)
+    model = build_model(
+        family, cfg.params, params, obs_mean, obs_std, low, high, meta, cfg.run.max_action
+    )
     data = model.SerializeToString()
     record["sha256"] = hashlib.sha256(data).hexdigest()
     out.parent.mkdir(parents=True, exist_ok=True)

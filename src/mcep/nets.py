@@ -6,6 +6,7 @@ algorithm states, so updates stay pure functions.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -142,41 +143,62 @@ class TanhGaussianActor(nn.Module):
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 
-def tanh_gaussian_log_prob(
-    mean: jax.Array, log_std: jax.Array, action: jax.Array, eps: float = 1e-6
-) -> jax.Array:
-    """log pi(a|s) of a tanh-squashed Gaussian at ``action`` in (-1, 1), summed over dims.
+def scale_action(action: jax.Array, max_action: float) -> jax.Array:
+    """``max_action * action``; at a bound of 1 the array itself (bitwise, by construction)."""
+    return action if max_action == 1.0 else max_action * action
 
-    log N(atanh a; mu, sigma) - sum log(1 - a^2); ``action`` is clipped just inside the open
-    interval so dataset actions at exactly +-1 stay finite.
+
+def tanh_gaussian_log_prob(
+    mean: jax.Array,
+    log_std: jax.Array,
+    action: jax.Array,
+    eps: float = 1e-6,
+    max_action: float = 1.0,
+) -> jax.Array:
+    """log pi(a|s) of a = max_action * tanh(u), u ~ N(mean, exp(log_std)), at ``action`` in
+    (-max_action, max_action), summed over dims.
+
+    With b = a / max_action: log N(atanh b; mu, sigma) - sum log(1 - b^2) - act_dim log
+    max_action; ``b`` is clipped just inside the open interval so dataset actions at exactly
+    the bound stay finite.
     """
+    if max_action != 1.0:
+        action = action / max_action
     a = jnp.clip(action, -1.0 + eps, 1.0 - eps)
     pre = jnp.arctanh(a)
     z = (pre - mean) / jnp.exp(log_std)
     normal = -0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
-    return jnp.sum(normal - jnp.log(1.0 - a**2 + eps), axis=-1)
+    log_prob = jnp.sum(normal - jnp.log(1.0 - a**2 + eps), axis=-1)
+    if max_action != 1.0:
+        log_prob = log_prob - action.shape[-1] * math.log(max_action)
+    return log_prob
 
 
 def tanh_gaussian_sample(
-    mean: jax.Array, log_std: jax.Array, key: jax.Array
+    mean: jax.Array, log_std: jax.Array, key: jax.Array, max_action: float = 1.0
 ) -> tuple[jax.Array, jax.Array]:
-    """A reparameterised sample and its log-probability (stable log-det form)."""
+    """A reparameterised sample a = max_action * tanh(u) and its log-probability (stable
+    log-det form)."""
     std = jnp.exp(log_std)
     pre = mean + std * jax.random.normal(key, mean.shape)
     action = jnp.tanh(pre)
     normal = -0.5 * ((pre - mean) / std) ** 2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
     # log(1 - tanh(x)^2) = 2 (log 2 - x - softplus(-2x))
     log_det = 2.0 * (jnp.log(2.0) - pre - jax.nn.softplus(-2.0 * pre))
-    return action, jnp.sum(normal - log_det, axis=-1)
+    log_prob = jnp.sum(normal - log_det, axis=-1)
+    if max_action != 1.0:
+        action = max_action * action
+        log_prob = log_prob - action.shape[-1] * math.log(max_action)
+    return action, log_prob
 
 
 def tanh_gaussian_samples(
-    mean: jax.Array, log_std: jax.Array, n: int, key: jax.Array
+    mean: jax.Array, log_std: jax.Array, n: int, key: jax.Array, max_action: float = 1.0
 ) -> tuple[jax.Array, jax.Array]:
     """``n`` reparameterised samples per state: actions (n, B, A), log-probabilities (n, B)."""
     shape = (n, *mean.shape)
     return tanh_gaussian_sample(
-        jnp.broadcast_to(mean, shape), jnp.broadcast_to(log_std, shape), key
+        jnp.broadcast_to(mean, shape), jnp.broadcast_to(log_std, shape), key, max_action
     )
 
 

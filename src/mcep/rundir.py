@@ -7,6 +7,7 @@ A run directory holds ``config.json`` (every resolved setting, :mod:`mcep.config
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -63,6 +64,10 @@ def load_run_config(directory: str | Path) -> TrainConfig:
         cfg = from_json(json.loads(path.read_text()), where=str(path))
     except (json.JSONDecodeError, TypeError, KeyError) as err:
         raise UserError(f"{path}: unreadable run config ({err})") from None
+    if cfg.run.max_action is None:
+        # Recorded before runs kept their action bound (mcep 0.2's first Humanoid jobs): the
+        # policies of that code acted in [-1, 1] whatever the environment's bounds.
+        cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, max_action=1.0))
     if (directory / "run.json").is_file():
         facts = read_facts(directory)
         cfg = resolve(cfg, facts["env_id"], facts["act_dim"])
@@ -104,7 +109,7 @@ def load_latest(run_dir: Path, step: int | None = None):
         found = at
     step, path = found[-1]
     agent = build_agent(cfg.algo, cfg.params, warn_stricter=False)  # warned when trained
-    spec = Spec(facts["obs_dim"], facts["act_dim"])
+    spec = Spec(facts["obs_dim"], facts["act_dim"], cfg.run.max_action)
     try:
         tree, _ = ckpt.load(path, checkpoint_template(agent, spec, cfg.run.seeds))
     except (ValueError, OSError) as err:

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 
 from mcep.algos.base import Algorithm, Params
 
-ACTION_BOUND = 1.0  # the loop's action range: candidates are clipped to [-1, 1]
+ACTION_BOUND = 1.0  # the default action bound: candidates are clipped to [-it, it]
 
 
 @dataclass(frozen=True)
@@ -85,9 +85,15 @@ def check_selection(agent_or_base: Any, cfg: SelectionConfig) -> None:
 
 
 def candidate_actions(
-    agent_or_base: Any, params: Params, obs: jax.Array, key: jax.Array, cfg: SelectionConfig
+    agent_or_base: Any,
+    params: Params,
+    obs: jax.Array,
+    key: jax.Array,
+    cfg: SelectionConfig,
+    max_action: float = ACTION_BOUND,
 ) -> jax.Array:
-    """(B, N, act_dim) candidate actions for observations ``obs`` (B, obs_dim)."""
+    """(B, N, act_dim) candidate actions for observations ``obs`` (B, obs_dim); noise
+    candidates are clipped to the action bound ``max_action`` (the run's)."""
     base, n = _base(agent_or_base), cfg.num_candidates
     batch = obs.shape[0]
     if candidate_mode(base, cfg) == "sample":
@@ -97,7 +103,7 @@ def candidate_actions(
     k_act, k_noise = jax.random.split(key)
     action = base.act(params, obs, k_act)
     noise = cfg.noise_std * jax.random.normal(k_noise, (batch, n, action.shape[-1]))
-    return jnp.clip(action[:, None] + noise, -ACTION_BOUND, ACTION_BOUND)
+    return jnp.clip(action[:, None] + noise, -max_action, max_action)
 
 
 def choose(q: jax.Array, key: jax.Array, method: str, temperature: float = 1.0) -> jax.Array:
@@ -116,6 +122,7 @@ def select_actions(
     obs: jax.Array,
     key: jax.Array,
     cfg: SelectionConfig,
+    max_action: float = ACTION_BOUND,
 ) -> jax.Array:
     """Actions (B, act_dim) for observations ``obs`` (B, obs_dim) under selection ``cfg``.
 
@@ -127,7 +134,7 @@ def select_actions(
     if cfg.method == "none":
         return base.act(params, obs, key)
     k_cand, k_pick = jax.random.split(key)
-    cands = candidate_actions(base, params, obs, k_cand, cfg)
+    cands = candidate_actions(base, params, obs, k_cand, cfg, max_action)
     batch, n, act_dim = cands.shape
     q = base.q_value(
         critic_params, jnp.repeat(obs, n, axis=0), cands.reshape(batch * n, act_dim)
@@ -150,7 +157,9 @@ def selection_params(agent: Any, state: Any) -> dict[str, Params]:
     return {"deploy": deploy, "critic": critic}
 
 
-def make_selecting_policy_fn(agent: Any, obs_mean, obs_std, cfg: SelectionConfig):
+def make_selecting_policy_fn(
+    agent: Any, obs_mean, obs_std, cfg: SelectionConfig, max_action: float = ACTION_BOUND
+):
     """jit(f)(stacked ``selection_params`` (P, ...), obs (P, E, obs_dim), key) -> (P, E, A).
 
     Observations are normalised as the policies and critic saw them in training; like
@@ -162,7 +171,7 @@ def make_selecting_policy_fn(agent: Any, obs_mean, obs_std, cfg: SelectionConfig
         keys = jax.random.split(key, obs.shape[0])
 
         def one(deploy, critic, o, k):
-            return select_actions(agent.base, deploy, critic, o, k, cfg)
+            return select_actions(agent.base, deploy, critic, o, k, cfg, max_action)
 
         return jax.vmap(one)(params["deploy"], params["critic"], (obs - mean) / std, keys)
 

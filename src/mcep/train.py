@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from mcep.config import TrainConfig
-from mcep.cores import use_xla_threads, xla_threads
+from mcep.cores import cpu_kind, use_xla_threads, xla_threads
 from mcep.engine import make_chunk_fn, prepare_data, schedule
 from mcep.errors import UserError
 from mcep.loggers import LoggedMetrics, check_available, make_loggers
@@ -52,7 +52,7 @@ class Run:
         from mcep.algos.base import Spec
         from mcep.config import resolve, validate
         from mcep.data import load_dataset
-        from mcep.envs import env_family, make_env
+        from mcep.envs import action_bound, env_family, make_env
         from mcep.envs.scores import reference_scores
         from mcep.registry import build_agent
 
@@ -70,6 +70,10 @@ class Run:
             raise UserError(f"{opts.dataset}: the dataset names no environment; pass --env ENV_ID")
         env = make_env(self.env_id)
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+        bound = cfg.run.max_action
+        if bound is None:
+            bound = action_bound(env, self.env_id)
+            cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, max_action=bound))
         env.close()
         if (obs_dim, act_dim) != (self.dataset.obs_dim, self.dataset.act_dim):
             raise UserError(
@@ -103,7 +107,7 @@ class Run:
         self.ref = reference_scores(
             self.env_id, self.dataset.ref_min_score, self.dataset.ref_max_score
         )
-        self.spec = Spec(obs_dim, act_dim)
+        self.spec = Spec(obs_dim, act_dim, cfg.run.max_action)
         self.seeds = cfg.run.seeds
         roots = [jax.random.PRNGKey(s) for s in self.seeds]
         self.init_keys = jax.numpy.stack([jax.random.fold_in(k, 0) for k in roots])
@@ -144,8 +148,10 @@ class Run:
             "env_id": self.env_id,
             # XLA's CPU thread pool: its size changes the numbers (mcep.cores); resume uses it.
             "xla_threads": xla_threads(),
+            "cpu_kind": cpu_kind(),  # and the CPU's vector ISA: another kind rounds otherwise
             "obs_dim": self.spec.obs_dim,
             "act_dim": self.spec.act_dim,
+            "action_bound": self.spec.max_action,  # the policies act in [-it, it]
             "reference_scores": None
             if self.ref is None
             else {"min": self.ref.min, "max": self.ref.max, "source": self.ref.source},
@@ -341,6 +347,13 @@ def warn_unless_same_xla_threads(out: Path) -> None:
     warning = use_xla_threads(recorded, str(out))
     if warning:
         print(f"mcep: warning: {warning}", file=sys.stderr)
+    kind = json.loads((out / "run.json").read_text()).get("cpu_kind")
+    if kind is not None and kind != cpu_kind():
+        print(
+            f"mcep: warning: {out} ran on a {kind} CPU and this one is {cpu_kind()}: the resumed "
+            "run agrees with an uninterrupted one to rounding, not bit for bit",
+            file=sys.stderr,
+        )
 
 
 def _remove_if_empty(directory: Path) -> None:

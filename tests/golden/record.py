@@ -9,6 +9,11 @@ been shown to by its own test, re-record that one in today's command form:
 
     .venv/bin/python tests/golden/record.py dql-mcep
 
+or, on a kind of CPU where the rows hold to rounding only (``mcep.cores.cpu_kind``), record
+that kind's own rows under ``cpu/<kind>/``, with code that gives the stored rows on theirs:
+
+    .venv/bin/python tests/golden/record.py --cpu-kind
+
 Each algorithm trains 40 updates on the suite's 3000-row random Hopper-v5 file (two seeds,
 vectorised; two evaluation strengths for X-mcep) and its ``metrics.jsonl`` is stored as
 ``tests/golden/<name>.jsonl`` beside the exact command that wrote it.
@@ -78,6 +83,14 @@ def main(names: list[str]) -> int:
     from helpers import write_random_d4rl
 
     from mcep.cli import main as mcep
+    from mcep.cores import cpu_kind
+
+    # --cpu-kind: this machine's own rows (today's command form) under cpu/<kind>/, for a CPU
+    # kind on which the first rows hold to rounding only (tests/test_golden.py)
+    kind = "--cpu-kind" in names
+    names = [n for n in names if n != "--cpu-kind"]
+    into = HERE / "cpu" / cpu_kind() if kind else HERE
+    into.mkdir(parents=True, exist_ok=True)
 
     unknown = sorted(set(names) - set(RUNS))
     if unknown:
@@ -87,15 +100,15 @@ def main(names: list[str]) -> int:
         data = write_random_d4rl(Path(tmp) / "hopper-random.hdf5")
         for name in names or RUNS:
             out = Path(tmp) / name
-            if names:
+            if names or kind:
                 argv = today_argv(name, str(data))
             else:
                 argv = ["train", "--algo", name, "--dataset", str(data), *COMMON, *RUNS[name]]
             assert mcep([*argv, "--out", str(out)]) == 0, name
             rows = (out / "metrics.jsonl").read_text()
             shown = ["mcep", *(("DATA" if a == str(data) else a) for a in argv)]
-            header = json.dumps({"recorded_with": shown})
-            (HERE / f"{name}.jsonl").write_text(header + "\n" + rows)
+            header = {"recorded_with": shown, **({"cpu_kind": cpu_kind()} if kind else {})}
+            (into / f"{name}.jsonl").write_text(json.dumps(header) + "\n" + rows)
             print(name, len(rows.splitlines()), "rows")
     return 0
 

@@ -17,7 +17,14 @@ import jax
 import jax.numpy as jnp
 
 from mcep.algos.base import Params, Spec
-from mcep.nets import DeterministicActor, TanhGaussianActor, tanh_gaussian_sample
+from mcep.nets import (
+    DeterministicActor,
+    TanhGaussianActor,
+    scale_action,
+    tanh_gaussian_log_prob,
+    tanh_gaussian_sample,
+    tanh_gaussian_samples,
+)
 
 T = TypeVar("T")
 
@@ -48,6 +55,12 @@ class SpecBound(Generic[T]):
             raise RuntimeError("the algorithm's networks are used before its init or init_actor")
         return self._value
 
+    @property
+    def spec(self) -> Spec:
+        """The spec the first :meth:`bind` was given."""
+        self.value  # noqa: B018 (raises before the first bind)
+        return self._spec
+
 
 class BoundActor:
     """An actor network ``build(spec)`` of observations, built by the first :meth:`init`."""
@@ -61,6 +74,11 @@ class BoundActor:
     def apply(self, params: Params, obs: jax.Array):
         return self._net.value.apply(params, obs)
 
+    @property
+    def max_action(self) -> float:
+        """The action bound of the spec it was initialised for: actions lie in [-it, it]."""
+        return self._net.spec.max_action
+
 
 def deterministic_actor(hidden: Sequence[int]) -> BoundActor:
     """a = max_action * tanh(MLP(s)): TD3+BC's actor, and BC's."""
@@ -68,7 +86,9 @@ def deterministic_actor(hidden: Sequence[int]) -> BoundActor:
 
 
 class TanhGaussianPolicy(BoundActor):
-    """The tanh-Gaussian actor of AWAC, CRR and CQL; deployed as tanh(mean)."""
+    """The tanh-Gaussian actor of AWAC, CRR and CQL, a = max_action * tanh(z); deployed as
+    max_action * tanh(mean). Its samples and log-probabilities are in the environment's units
+    (``max_action`` from the spec it was initialised for)."""
 
     def __init__(self, hidden: Sequence[int]):
         super().__init__(lambda spec: TanhGaussianActor(spec.act_dim, hidden))
@@ -79,7 +99,19 @@ class TanhGaussianPolicy(BoundActor):
 
     def act(self, params: Params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
         mean, _ = self.dist(params, obs)
-        return jnp.tanh(mean)
+        return scale_action(jnp.tanh(mean), self.max_action)
 
     def sample(self, params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
-        return tanh_gaussian_sample(*self.dist(params, obs), key)[0]
+        return self.sample_dist(*self.dist(params, obs), key)[0]
+
+    def sample_dist(self, mean: jax.Array, log_std: jax.Array, key: jax.Array):
+        """A reparameterised sample of the distribution (mean, log_std) and its log-prob."""
+        return tanh_gaussian_sample(mean, log_std, key, max_action=self.max_action)
+
+    def samples_dist(self, mean: jax.Array, log_std: jax.Array, n: int, key: jax.Array):
+        """``n`` samples per state, (n, B, A), and their log-probs (n, B)."""
+        return tanh_gaussian_samples(mean, log_std, n, key, max_action=self.max_action)
+
+    def log_prob(self, mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
+        """log pi(action|s) of (dataset) actions in [-max_action, max_action]."""
+        return tanh_gaussian_log_prob(mean, log_std, action, max_action=self.max_action)

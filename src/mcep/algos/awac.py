@@ -13,7 +13,7 @@ Evaluation policy pi^e: its own objective (eq. 8), with a^ a reparameterised sam
 
 (The paper writes -A(s, a^); the baseline term has no gradient, so the gradient is the same.)
 Everything updates every step; both actors start from identical weights; deployment is
-tanh(mean).
+max_action * tanh(mean) (max_action: the action bound).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from mcep.algos.base import (
     init_actor_critic,
     soft_update,
 )
-from mcep.nets import CriticEnsemble, tanh_gaussian_log_prob, tanh_gaussian_sample
+from mcep.nets import CriticEnsemble
 
 
 @dataclass(frozen=True)
@@ -146,20 +146,20 @@ def make_awac(cfg: AWACConfig) -> Algorithm:
 
     def policy_loss(actor_params, state: AWACState, batch: Batch, key, strength):
         mean, log_std = dist(actor_params, batch.observations)
-        a_tilde, _ = tanh_gaussian_sample(mean, log_std, key)
+        a_tilde, _ = policy.sample_dist(mean, log_std, key)
         q_data = critic_net.apply(state.critic, batch.observations, batch.actions).min(axis=0)
         v = critic_net.apply(state.critic, batch.observations, a_tilde).min(axis=0)
         w = advantage_weights(q_data - v, strength, cfg.max_weight)
-        log_prob = tanh_gaussian_log_prob(mean, log_std, batch.actions)
+        log_prob = policy.log_prob(mean, log_std, batch.actions)
         loss = -(w * log_prob).mean()  # eq. 6
         return loss, {"actor_loss": loss, "weight_mean": w.mean()}
 
     def eval_policy_loss(actor_params, state: AWACState, batch: Batch, key, strength):
         mean, log_std = dist(actor_params, batch.observations)
-        a_hat, _ = tanh_gaussian_sample(mean, log_std, key)
+        a_hat, _ = policy.sample_dist(mean, log_std, key)
         q_bar = critic_net.apply(state.critic, batch.observations, a_hat).mean(axis=0)
         q_bar = jnp.minimum(q_bar, cfg.eval_q_clip)
-        log_prob = tanh_gaussian_log_prob(mean, log_std, batch.actions)
+        log_prob = policy.log_prob(mean, log_std, batch.actions)
         loss = (-q_bar - strength * log_prob).mean()  # eq. 8
         return loss, {"actor_loss": loss}
 

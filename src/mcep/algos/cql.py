@@ -12,15 +12,17 @@ sampled as in its appendix F)
 
     min_q_weight * ( T logsumexp_j[(Q(s, a_j) - log mu(a_j)) / T] - Q(s, a_data) ),
 
-where the a_j are ``num_samples`` uniform actions (log mu = act_dim * log 1/2), as many
-samples of the current policy at s and as many at s' (log mu = their log-probability, no
-gradient), all scored at s. With ``lagrange`` the weight becomes alpha' * min_q_weight and
-alpha' is tuned so that the gap (logsumexp - data Q) stays near ``target_action_gap``.
+where the a_j are ``num_samples`` uniform actions in the action box [-m, m] (log mu = act_dim *
+log 1/(2m)), as many samples of the current policy at s and as many at s' (log mu = their
+log-probability, no gradient), all scored at s. With ``lagrange`` the weight becomes alpha' *
+min_q_weight and alpha' is tuned so that the gap (logsumexp - data Q) stays near
+``target_action_gap``.
 
 Actor: SAC, tanh-Gaussian, loss  E[alpha log pi(a|s) - min_i Q_i(s, a)]  with a
 reparameterised, and the entropy temperature alpha tuned towards entropy -act_dim. As in the
 official code, the critic, actor and temperature steps all start from the same parameters
-(the actor sees the critic from before this step's critic update). Deployment: tanh(mean).
+(the actor sees the critic from before this step's critic update). Deployment:
+max_action * tanh(mean).
 
 MCEP and CQL. CQL's only constraint lives in the critic: min_q_weight makes Q pessimistic
 outside the data, and the actor maximises that pessimistic Q with no behaviour term at all.
@@ -53,12 +55,7 @@ from mcep.algos.base import (
     init_actor_critic,
     soft_update,
 )
-from mcep.nets import (
-    CriticEnsemble,
-    tanh_gaussian_log_prob,
-    tanh_gaussian_sample,
-    tanh_gaussian_samples,
-)
+from mcep.nets import CriticEnsemble
 
 
 @dataclass(frozen=True)
@@ -161,7 +158,7 @@ def make_cql(cfg: CQLConfig) -> Algorithm:
         k_next, k_rand, k_curr, k_next_pi = jax.random.split(key, 4)
         obs, nxt = batch.observations, batch.next_observations
         mean_n, log_std_n = dist(state.actor, nxt)
-        next_action, next_logp = tanh_gaussian_sample(mean_n, log_std_n, k_next)
+        next_action, next_logp = policy.sample_dist(mean_n, log_std_n, k_next)
         next_q = critic_net.apply(state.critic_target, nxt, next_action).min(axis=0)
         if cfg.backup_entropy:
             next_q = next_q - jnp.exp(state.log_alpha) * next_logp
@@ -171,12 +168,13 @@ def make_cql(cfg: CQLConfig) -> Algorithm:
 
         # CQL(H) proposals, all scored at s: uniform, pi(.|s), pi(.|s').
         n, (b, a_dim) = cfg.num_samples, batch.actions.shape
-        uniform = jax.random.uniform(k_rand, (n, b, a_dim), minval=-1.0, maxval=1.0)
-        curr, curr_logp = tanh_gaussian_samples(*dist(state.actor, obs), n, k_curr)
-        next_pi, next_pi_logp = tanh_gaussian_samples(mean_n, log_std_n, n, k_next_pi)
+        m = policy.max_action  # uniform on [-m, m]^A: density (1 / 2m)^A
+        uniform = jax.random.uniform(k_rand, (n, b, a_dim), minval=-m, maxval=m)
+        curr, curr_logp = policy.samples_dist(*dist(state.actor, obs), n, k_curr)
+        next_pi, next_pi_logp = policy.samples_dist(mean_n, log_std_n, n, k_next_pi)
         proposals = jnp.concatenate([uniform, curr, next_pi], axis=0)  # (3n, B, A)
         log_density = jnp.concatenate(
-            [jnp.full((n, b), a_dim * jnp.log(0.5)), curr_logp, next_pi_logp], axis=0
+            [jnp.full((n, b), a_dim * jnp.log(0.5 / m)), curr_logp, next_pi_logp], axis=0
         )
         obs_rep = jnp.broadcast_to(obs, (3 * n, *obs.shape))
         q_ood = critic_net.apply(critic_params, obs_rep, proposals)  # (2, 3n, B)
@@ -197,12 +195,12 @@ def make_cql(cfg: CQLConfig) -> Algorithm:
 
     def actor_loss(actor_params, state: CQLState, batch: Batch, key, bc_phase):
         mean, log_std = dist(actor_params, batch.observations)
-        action, logp = tanh_gaussian_sample(mean, log_std, key)
+        action, logp = policy.sample_dist(mean, log_std, key)
         alpha = jnp.exp(state.log_alpha)
         q = critic_net.apply(state.critic, batch.observations, action).min(axis=0)
         loss = (alpha * logp - q).mean()  # SAC's policy objective on the conservative Q
         if cfg.bc_steps > 0:
-            bc = (alpha * logp - tanh_gaussian_log_prob(mean, log_std, batch.actions)).mean()
+            bc = (alpha * logp - policy.log_prob(mean, log_std, batch.actions)).mean()
             loss = jnp.where(bc_phase, bc, loss)
         return loss, {"actor_loss": loss, "log_prob": jax.lax.stop_gradient(logp)}
 

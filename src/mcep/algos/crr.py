@@ -16,7 +16,7 @@ Policy: tanh-Gaussian, advantage-weighted maximum likelihood (CRR eq. 3 with f =
 
 with Q the pessimistic min of the two critics. The policy step runs every update, after the
 critic step and against the updated critic (as the jaxrl-based AWAC here; Acme computes both
-from the same parameters). Deployment: tanh(mean).
+from the same parameters). Deployment: max_action * tanh(mean).
 
 MCEP strength: beta. beta -> infinity gives w = 1, plain behaviour cloning (the strongest
 constraint); small beta puts all the weight on the highest-advantage data actions, so *smaller
@@ -47,7 +47,6 @@ from mcep.algos.base import (
     init_actor_critic,
     soft_update,
 )
-from mcep.nets import tanh_gaussian_log_prob, tanh_gaussian_samples
 
 
 @dataclass(frozen=True)
@@ -113,7 +112,7 @@ def make_crr(cfg: CRRConfig) -> Algorithm:
 
     def advantage(mean, log_std, critic_params, batch: Batch, key, q_data):
         """A(s, a_data) = Q(s, a_data) - mean of Q(s, a_j) over m samples a_j ~ pi(s)."""
-        samples, _ = tanh_gaussian_samples(mean, log_std, cfg.num_samples, key)
+        samples, _ = policy.samples_dist(mean, log_std, cfg.num_samples, key)
         obs_rep = jnp.broadcast_to(batch.observations, (cfg.num_samples, *batch.observations.shape))
         value = min_q(critic_params, obs_rep, samples).mean(axis=0)
         return q_data - value
@@ -123,7 +122,7 @@ def make_crr(cfg: CRRConfig) -> Algorithm:
         q_data = data_q(state, batch) if q_data is None else q_data
         adv = advantage(mean, log_std, state.critic, batch, key, q_data)
         w = advantage_weights(adv, strength, cfg.max_weight)  # CRR eq. 3, f = exp
-        loss = -(w * tanh_gaussian_log_prob(mean, log_std, batch.actions)).mean()
+        loss = -(w * policy.log_prob(mean, log_std, batch.actions)).mean()
         return loss, {"actor_loss": loss, "weight_mean": w.mean()}
 
     def update(state: CRRState, batch: Batch, key: jax.Array, step: jax.Array):

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mcep.algos.actors import SpecBound
 from mcep.algos.base import (
     Algorithm,
     Batch,
@@ -46,7 +47,7 @@ from mcep.nets import (
     sinusoidal_embedding,
 )
 
-MAX_ACTION = 1.0  # the loop's action range (D4RL locomotion)
+MAX_ACTION = 1.0  # the default action bound (D4RL locomotion); a run uses its spec's
 
 
 @dataclass(frozen=True)
@@ -365,14 +366,17 @@ def make_dql(cfg: DQLConfig) -> Algorithm:
     noise_net = DiffusionNoiseNet(cfg.hidden, cfg.t_dim)
     critic_net = MishCriticEnsemble(cfg.hidden, num=2)
     sched = make_schedule(cfg.timesteps, cfg.beta_min, cfg.beta_max)
+    bound = SpecBound(lambda spec: spec.max_action)  # x0 and the action clipped to [-it, it]
 
     def sample(actor_params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
         act_dim = actor_params["params"]["final"]["bias"].shape[-1]
         # All of the chain's Gaussian noise in one draw: every PRNG call costs compile time.
         noise = jax.random.normal(key, (cfg.timesteps + 1, obs.shape[0], act_dim))
-        return reverse_sample(conditioned_noise_net(actor_params, obs, cfg.timesteps), sched, noise)
+        eps = conditioned_noise_net(actor_params, obs, cfg.timesteps)
+        return reverse_sample(eps, sched, noise, bound.value)
 
     def init_actor(key: jax.Array, spec: Spec) -> Params:
+        bound.bind(spec)
         return noise_net.init(
             key,
             jnp.zeros((1, spec.act_dim)),
@@ -404,7 +408,7 @@ def make_dql(cfg: DQLConfig) -> Algorithm:
         obs = batch.observations
         eps = conditioned_noise_net(actor_params, obs, cfg.timesteps)
         bc = epsilon_loss(eps, sched, batch.actions, t, z[0])  # eq. 9's C
-        a_pi = reverse_sample(eps, sched, z[1:])
+        a_pi = reverse_sample(eps, sched, z[1:], bound.value)
         # Critic i's Q is maximised and the other's |Q| normalises it. Each is evaluated alone
         # (its parameters picked by the traced index), so the gradient runs through critic i
         # only; through the ensemble, the other critic would be differentiated too, with a

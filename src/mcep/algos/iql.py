@@ -10,11 +10,11 @@ The policy is extracted by advantage-weighted regression (AWR) and never enters 
 or V's targets, so MCEP evaluation policies are AWR at a larger inverse temperature beta (a
 milder constraint) against the very same Q and V: ``policy_loss``'s ``strength`` is beta.
 
-Policy: Gaussian with a state-independent log-std (clipped to [-5, 2]) around tanh(MLP(s)),
-log-likelihood of the raw data action (no tanh squashing of the distribution); deployment is
-the mean. Defaults are the official MuJoCo locomotion config: (256, 256) networks, lr 3e-4,
-expectile 0.7, beta 3, tau 0.005, no dropout, actor lr on a cosine decay to 0 over the run,
-rewards scaled by 1000 / (max - min episode return), no state normalisation (optional here:
+Policy: Gaussian with a state-independent log-std (clipped to [-5, 2]) around m tanh(MLP(s)), m
+the action bound, log-likelihood of the raw data action (no tanh squashing of the distribution);
+deployment is the mean. Defaults are the official MuJoCo locomotion config: (256, 256) networks,
+lr 3e-4, expectile 0.7, beta 3, tau 0.005, no dropout, actor lr on a cosine decay to 0 over the
+run, rewards scaled by 1000 / (max - min episode return), no state normalisation (optional here:
 ``normalize_states``), orthogonal sqrt(2) init with zero bias on every layer.
 
 One deliberate difference: the official code takes the policy step between the V and the Q
@@ -49,7 +49,7 @@ from mcep.algos.base import (
     gradient_step,
     soft_update,
 )
-from mcep.nets import MLP, CriticEnsemble, default_init
+from mcep.nets import MLP, CriticEnsemble, default_init, scale_action
 
 # The official learner passes log_std_min=-5; the policy module's own maximum is 2.
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -140,15 +140,18 @@ class IQLState(NamedTuple):
 
 
 class GaussianActor(nn.Module):
-    """pi(a|s) = N(tanh(MLP(s)), diag(exp(log_std))^2) with a state-independent log-std."""
+    """pi(a|s) = N(max_action tanh(MLP(s)), diag(exp(log_std))^2), state-independent log-std."""
 
     act_dim: int
     hidden: Sequence[int] = (256, 256)
+    max_action: float = 1.0
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         h = MLP(self.hidden, activate_final=True)(obs)
-        mean = jnp.tanh(nn.Dense(self.act_dim, kernel_init=default_init())(h))
+        mean = scale_action(
+            jnp.tanh(nn.Dense(self.act_dim, kernel_init=default_init())(h)), self.max_action
+        )
         log_std = self.param("log_std", nn.initializers.zeros, (self.act_dim,))
         log_std = jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
         return mean, jnp.broadcast_to(log_std, mean.shape)
@@ -243,7 +246,7 @@ def make_awr_algorithm(
     critic_net = CriticEnsemble(hidden, num=2)
     value_net = ValueNet(hidden, layer_norm=value_layer_norm)
 
-    actor = BoundActor(lambda spec: GaussianActor(spec.act_dim, hidden))
+    actor = BoundActor(lambda spec: GaussianActor(spec.act_dim, hidden, spec.max_action))
     dist, init_actor = actor.apply, actor.init
 
     def init(key: jax.Array, spec: Spec) -> IQLState:
@@ -270,7 +273,8 @@ def make_awr_algorithm(
     def sample(actor_params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
         mean, log_std = dist(actor_params, obs)
         noise = jax.random.normal(key, mean.shape)
-        return jnp.clip(mean + jnp.exp(log_std) * noise, -1.0, 1.0)  # as the official clip
+        m = actor.max_action  # the official clip, to the action bound
+        return jnp.clip(mean + jnp.exp(log_std) * noise, -m, m)
 
     def min_target_q(state: IQLState, obs: jax.Array, actions: jax.Array) -> jax.Array:
         return critic_net.apply(state.critic_target, obs, actions).min(axis=0)

@@ -45,9 +45,9 @@ class TD3BCConfig:
     tau: float = 0.005
     """Soft target-update rate for the critic and target-policy target networks."""
     policy_noise: float = 0.2
-    """Std of the TD3 smoothing noise added to the target action."""
+    """Std of the TD3 smoothing noise added to the target action (times the action bound)."""
     noise_clip: float = 0.5
-    """Clip of the TD3 smoothing noise."""
+    """Clip of the TD3 smoothing noise (times the action bound)."""
     policy_delay: int = 2
     """Policies (and target networks) update once every this many critic steps."""
     q_normalizer: Literal["policy", "data"] = "policy"
@@ -97,12 +97,14 @@ def make_td3bc(cfg: TD3BCConfig) -> Algorithm:
         return actor.apply(actor_params, obs)
 
     def critic_loss(critic_params, state: TD3BCState, batch: Batch, key):
+        # In units of the action bound m, as in the official TD3+BC (noise and clip times m).
+        m = actor.max_action
         noise = jnp.clip(
-            cfg.policy_noise * jax.random.normal(key, batch.actions.shape),
-            -cfg.noise_clip,
-            cfg.noise_clip,
+            cfg.policy_noise * m * jax.random.normal(key, batch.actions.shape),
+            -cfg.noise_clip * m,
+            cfg.noise_clip * m,
         )
-        next_action = jnp.clip(act(state.actor_target, batch.next_observations) + noise, -1, 1)
+        next_action = jnp.clip(act(state.actor_target, batch.next_observations) + noise, -m, m)
         next_q = critic_net.apply(state.critic_target, batch.next_observations, next_action)
         target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_q.min(axis=0)
         q = critic_net.apply(critic_params, batch.observations, batch.actions)

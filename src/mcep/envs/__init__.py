@@ -3,6 +3,7 @@
 from mcep.envs.mujoco import (
     FAMILY_TO_ID,
     SUPPORTED_MUJOCO_IDS,
+    action_bound,
     env_family,
     make_env,
     quiet_mujoco_warnings,
@@ -19,6 +20,7 @@ __all__ = [
     "FAMILY_TO_ID",
     "SUPPORTED_MUJOCO_IDS",
     "RefScores",
+    "action_bound",
     "env_family",
     "make_env",
     "normalized_score",

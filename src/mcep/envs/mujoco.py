@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 import gymnasium as gym
+import numpy as np
 
 from mcep.errors import UserError
 
@@ -96,6 +97,26 @@ def quiet_mujoco_warnings() -> Iterator[None]:
         yield
     finally:
         mujoco.set_mju_user_warning(old)
+
+
+def action_bound(env: gym.Env, env_id: str) -> float:
+    """The bound b of an action space that is the box [-b, b] in every dimension: the range
+    every mcep policy acts in (Hopper-v5 ... Walker2d-v5: 1, Humanoid-v5: 0.4). Any other
+    space is a :class:`~mcep.errors.UserError` that names it and ``--max-action``."""
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box):
+        raise UserError(f"{env_id}: action space {space} is not a box of continuous actions")
+    low = np.asarray(space.low, np.float64).reshape(-1)
+    high = np.asarray(space.high, np.float64).reshape(-1)
+    if not (np.all(np.isfinite(high)) and high[0] > 0 and np.all(high == high[0])
+            and np.all(low == -high)):  # fmt: skip
+        raise UserError(
+            f"{env_id}: actions range over [{low.min():g}, {high.max():g}] but not as one box "
+            "[-b, b] in every dimension; pass --max-action B to choose the policies' bound"
+        )
+    # The shortest decimal of the float32 bound (0.4, not 0.4000000059604645): float32 of it
+    # is the environment's bound exactly.
+    return float(str(np.float32(high[0])))
 
 
 def make_env(env_id: str, **kwargs) -> gym.Env:

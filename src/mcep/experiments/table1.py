@@ -72,6 +72,50 @@ def load_family(root: Path, family: str) -> dict[str, list[dict]]:
     return dict(found)
 
 
+def remade_datasets(root: Path, cards: Path) -> dict[str, dict]:
+    """dataset -> what its jobs under ``root`` ran on where that is not the dataset of its card
+    in ``cards`` (results/datasets/): {"card": (episodes, mean return), "jobs": {(episodes,
+    mean return): [job folder, ...]}}. ``mcep data make`` remakes a dataset byte for byte on
+    the CPU kind it was made on; on another one (mcep.cores.cpu_kind) rounding parts the
+    trajectories, so a remade copy is another sample of the same recipe. A job's run.json says
+    which copy it read (its episodes and mean return)."""
+    out: dict[str, dict] = {}
+    for run in sorted(root.glob("*/*/run.json")):
+        config = json.loads((run.parent / "config.json").read_text())
+        name, facts = dataset_label(config), json.loads(run.read_text()).get("dataset") or {}
+        card_path = cards / f"{name}.json"
+        if not card_path.is_file() or "episodes" not in facts:
+            continue
+        card = json.loads(card_path.read_text())
+        want = (card["episodes"], round(card["return_mean"], 1))
+        got = (facts["episodes"], round(facts["return_mean"], 1))
+        if got != want:
+            entry = out.setdefault(name, {"card": want, "jobs": defaultdict(list)})
+            entry["jobs"][got].append(f"{run.parent.parent.name}/{run.parent.name}")
+    return out
+
+
+def remade_note(remade: dict[str, dict]) -> str:
+    """The paragraph that names the jobs of :func:`remade_datasets` ("" when there are none)."""
+    if not remade:
+        return ""
+    lines = [
+        "Dataset copies: the jobs below read a remake of their dataset whose statistics differ "
+        "from its card in `results/datasets/` (remade with `mcep data make` on another kind of "
+        "CPU, where the behaviour policy's rollouts agree to rounding, not bit for bit, and so "
+        "part ways: the same recipe and policy, another sample of it). Each job's run.json "
+        "records the copy it read."
+    ]
+    for name, entry in sorted(remade.items()):
+        (ce, cm) = entry["card"]
+        for (e, m), jobs in sorted(entry["jobs"].items()):
+            lines.append(
+                f"- {name}: card {ce} episodes, mean return {cm:.1f}; this copy {e} episodes, "
+                f"{m:.1f}: {', '.join(jobs)}"
+            )
+    return "\n".join(lines)
+
+
 def with_mcep_target(plain: dict, mcep: dict) -> dict:
     """Protocol 4's plain TD3BC at alpha 2.5, from protocol 1: TD3BC-MCEP's target policy at
     target alpha 2.5 *is* plain TD3BC at 2.5, bitwise (its critic and target actor never read
@@ -586,6 +630,9 @@ def write_all(root: str | Path = "results/table1-v5") -> list[Path]:
     fams["td3bc"] = with_mcep_target(fams["td3bc"], fams["td3bc-mcep"])
     inference = load_inference(root)
     note = budget_note(fams)
+    copies = remade_note(remade_datasets(root, root.parent / "datasets"))
+    if copies:
+        note = f"{note}\n\n{copies}"
     what = (
         "Cells: normalised score, mean +- standard error over seeds (their number in brackets; "
         "one seed: no error); "
