@@ -1,0 +1,49 @@
+#!/bin/bash
+# The long runs of issues 10 and 15 on a machine that may be fresh: run a sweep file's jobs one
+# after another, skipping each job whose small files are already committed under RESULTS_DIR
+# (a fresh machine has no run directories, and `mcep sweep` would start those jobs over) and
+# each job another process is writing (its .claim); make a job's dataset first when data/ lacks
+# it (`mcep data make`, one maker per dataset by flock, at the XLA thread count its SAC run
+# recorded); resume a job whose run directory is there; after each job, run FINISH (the
+# results folder's finish.sh: small files, then the follow-ups). Run from the repository root:
+#   nohup taskset -c 1 bash results/run-jobs.sh configs/sweeps/table1-v5-awac.toml \
+#       results/table1-v5/awac-mcep results/table1-v5/finish.sh >> runs/awac.log 2>&1 &
+#   CODE=DIR   a frozen checkout whose src/ the jobs and follow-ups run on (default: this one),
+#              so that later commits here do not change a sweep under way
+set -u
+SWEEP=$1; RES=$2; FIN=$3
+CODE=${CODE:-$PWD}
+BIN=$PWD/.venv/bin
+export PJRT_NPROC=1   # the sweeps' jobs run XLA on one thread, one job per core (README)
+mcep() { PYTHONPATH=$CODE/src "$BIN/mcep" "$@"; }
+cmds=$(mktemp); wrap=$(mktemp)
+printf '#!/bin/bash\nPYTHONPATH=%q exec %q "$@"\n' "$CODE/src" "$BIN/mcep" > "$wrap"
+chmod +x "$wrap"   # the finish scripts' mcep: the jobs' code
+mcep sweep "$SWEEP" --commands > "$cmds" || exit 1
+while read -r cmd; do
+  out=$(sed 's/.*--out \([^ ]*\).*/\1/' <<<"$cmd"); job=$(basename "$out")
+  [ -f "$RES/$job/metrics.jsonl" ] && continue          # committed
+  [ -e "$out/.claim" ] && continue                       # another process writes it
+  ds=$(sed 's/.*--dataset \([^ ]*\).*/\1/' <<<"$cmd")
+  mkdir -p "$(dirname "$ds")"
+  (
+    flock 9
+    if [ ! -f "$ds" ]; then
+      echo "$(date -u) make $ds"
+      env -u PJRT_NPROC PYTHONPATH="$CODE/src" "$BIN/mcep" data make "$(basename "$ds" .hdf5)" \
+        --out "$ds" --no-progress </dev/null
+    fi
+  ) 9>"$ds.lock"
+  [ -f "$ds" ] || { echo "$(date -u) no dataset $ds: $job skipped"; continue; }
+  if [ -f "$out/config.json" ]; then
+    echo "$(date -u) resume $job"
+    mcep train --resume "$out" --no-progress </dev/null || echo "$(date -u) $job: exit $?"
+  else
+    echo "$(date -u) start $job"
+    # shellcheck disable=SC2086  # the sweep's own command, word for word
+    PYTHONPATH=$CODE/src "$BIN/"$cmd --no-progress </dev/null || echo "$(date -u) $job: exit $?"
+  fi
+  MCEP=$wrap PY=$BIN/python nice bash "$FIN" || echo "$(date -u) $FIN failed"
+done < "$cmds"
+rm -f "$cmds" "$wrap"
+echo "$(date -u) $SWEEP: no job left to run here"

@@ -1,0 +1,43 @@
+"""results/run-jobs.sh: a sweep's jobs on a fresh machine, skipping the committed ones."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_runs_only_the_jobs_not_committed(hopper_random, tmp_path):
+    sweep = tmp_path / "tiny.toml"
+    sweep.write_text(
+        f'out = "{tmp_path}/runs/tiny"\n[train]\nalgo = "bc"\ndataset = "{hopper_random}"\n'
+        "steps = 20\neval_every = 20\neval_episodes = 1\nbatch_size = 16\nhidden = [8, 8]\n"
+        "[grid]\nseeds = [[0], [1]]\n"
+    )
+    res = tmp_path / "results" / "tiny"
+    (res / "seeds=0").mkdir(parents=True)
+    (res / "seeds=0" / "metrics.jsonl").write_text("{}\n")  # committed: not to run again
+    finish = tmp_path / "finish.sh"  # a finish script that records what it was given
+    finish.write_text(f'echo "$MCEP $PY" >> {tmp_path}/finished\n')
+    # the repository's own environment: bin/mcep and bin/python of the running interpreter
+    venv = tmp_path / "repo"
+    (venv / ".venv").mkdir(parents=True)
+    (venv / ".venv" / "bin").symlink_to(Path(sys.executable).parent)
+    env = {**os.environ, "CODE": str(ROOT)}
+    r = subprocess.run(
+        ["bash", str(ROOT / "results" / "run-jobs.sh"), str(sweep), str(res), str(finish)],
+        cwd=venv, env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert not (tmp_path / "runs" / "tiny" / "seeds=0").exists()
+    done = tmp_path / "runs" / "tiny" / "seeds=1"
+    assert json.loads((done / "config.json").read_text())["seeds"] == [1]
+    assert json.loads((done / "run.json").read_text())["action_bound"] == 1.0
+    assert "start seeds=1" in r.stdout and "seeds=0" not in r.stdout
+    (line,) = (tmp_path / "finished").read_text().splitlines()  # once, after the one job
+    wrapper = Path(line.split()[0])
+    assert not wrapper.exists()  # removed at the end
