@@ -54,6 +54,11 @@ CASES = {
     "dql-softmax": {"eval_selection": "softmax", "eval_candidates": 7},
     "dql-argmax": {"eval_selection": "argmax", "eval_candidates": 7},
     "dql-sample": {"eval_selection": "sample"},
+    # Humanoid-v5's action bound: every family scales its actions to it (README, Action bounds)
+    "td3bc-b0.4": {"max_action": 0.4},
+    "awac-b0.4": {"max_action": 0.4},
+    "iql-b0.4": {"max_action": 0.4},
+    "dql-argmax-b0.4": {"eval_selection": "argmax", "eval_candidates": 7, "max_action": 0.4},
 }
 
 
@@ -69,15 +74,18 @@ def test_onnx_actions_equal_mcep_actions(case, hopper_random):
 
     algo = case.split("-")[0]
     hidden = (32, 32, 32) if algo == "dql" else (32, 32)
-    cfg = dataclasses.replace(default_config(algo), hidden=hidden, **CASES[case])
+    settings = dict(CASES[case])
+    bound = settings.pop("max_action", 1.0)
+    cfg = dataclasses.replace(default_config(algo), hidden=hidden, **settings)
     agent = build_agent(algo, cfg)
     obs = dataset_states(hopper_random)
-    spec = Spec(obs.shape[1], 3)
+    spec = Spec(obs.shape[1], 3, bound)
     state = jax.jit(agent.init, static_argnums=1)(jax.random.PRNGKey(7), spec)
     params = jax.tree.map(lambda x: np.asarray(x[0]), agent.deploy_params(state))
     mean, std = obs.mean(0), obs.std(0) + 0.1
     low, high = -np.full(3, 0.8, np.float32), np.full(3, 0.9, np.float32)  # a real clip
-    model = build_model(agent.base.name, cfg, params, mean, std, low, high)
+    low, high = bound * low, bound * high
+    model = build_model(agent.base.name, cfg, params, mean, std, low, high, max_action=bound)
     session = ort.InferenceSession(model.SerializeToString())
 
     key = jax.random.PRNGKey(11)
