@@ -74,8 +74,11 @@ def train_config(algo: str, dataset, **settings):
     return from_json({"algo": algo, "dataset": str(dataset), **settings})
 
 
-def assert_recorded(run_dir, cfg, env_id: str = "Hopper-v5", act_dim: int = 3) -> None:
-    """The run's config.json is ``cfg`` resolved, with the divergence bound the data gave."""
+def assert_recorded(
+    run_dir, cfg, env_id: str = "Hopper-v5", act_dim: int = 3, max_action: float = 1.0
+) -> None:
+    """The run's config.json is ``cfg`` resolved, with the divergence bound the data gave and
+    the environment's action bound (Hopper-v5's: 1)."""
     import dataclasses
 
     from mcep.config import resolve
@@ -84,5 +87,7 @@ def assert_recorded(run_dir, cfg, env_id: str = "Hopper-v5", act_dim: int = 3) -
     recorded = load_run_config(run_dir)
     assert recorded.run.q_bound > 0  # the divergence bound, resolved from the data
     expected = resolve(cfg, env_id, act_dim)
-    run = dataclasses.replace(expected.run, q_bound=recorded.run.q_bound)
+    run = dataclasses.replace(
+        expected.run, q_bound=recorded.run.q_bound, max_action=cfg.run.max_action or max_action
+    )
     assert recorded == dataclasses.replace(expected, run=run)

@@ -183,7 +183,16 @@ def test_minari_export_loads_with_minari(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("slug", ["hopper-v5", "halfcheetah-v5", "walker2d-v5", "humanoid-v5"])
 def test_committed_policies_reproduce_their_recorded_returns(slug):
+    """The first evaluation episode of each committed policy, as its file records it; on a CPU
+    kind with returns of its own (tests/golden/cpu/<kind>/policy_returns.json: rollouts round
+    otherwise there and part ways), as that file records them."""
+    from pathlib import Path
+
     from mcep.collect.policies import ASSETS, EVAL_SEED_BASE, episode_returns, numpy_policy
+    from mcep.cores import cpu_kind
+
+    own = Path(__file__).parent / "golden" / "cpu" / cpu_kind() / "policy_returns.json"
+    kind_returns = json.loads(own.read_text())["returns"].get(slug, {}) if own.is_file() else {}
 
     found = [r for r in ("medium", "expert") if (ASSETS / slug / f"{r}.npz").exists()]
     if not found:
@@ -194,6 +203,7 @@ def test_committed_policies_reproduce_their_recorded_returns(slug):
         for key in ("training_step", "policy_return", "run_config", "weights_sha256"):
             assert key in info, (role, key)
         rets, _ = episode_returns(info["env_id"], numpy_policy(arrays, info).act, 1, EVAL_SEED_BASE)
-        assert rets[0] == info["eval_returns"][0], role  # the snapshot's first eval episode
+        # the snapshot's first eval episode
+        assert rets[0] == kind_returns.get(role, info["eval_returns"][0]), role
     if "expert" in found:
         assert info["ref_max_score"] > info["ref_min_score"]

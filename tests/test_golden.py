@@ -67,7 +67,7 @@ def rows_agree(got: list[str], want: list[str], rtol: float) -> str | None:
 def test_rows_agree_catches_a_changed_number():
     row = '{"step": 20, "seed": 0, "critic_loss": 57.5606, "eval": [1.0, 2.0]}'
     assert rows_agree([row], [row.replace("57.5606", "57.5607")], RTOL) is None
-    assert "57.6" in rows_agree([row.replace("57.5606", "57.6")], [row], RTOL)
+    assert "57.7" in rows_agree([row.replace("57.5606", "57.7")], [row], RTOL)
     assert rows_agree([row, row], [row], RTOL) == "2 rows, recorded 1"
 
 

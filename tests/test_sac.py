@@ -168,11 +168,15 @@ def test_collection_equals_recorded(tmp_path, case, interrupted):
     # the online loop leaves the very bytes that the loop before the collection-speed work
     # left (tests/golden/sac_record.py): final state, replay rows, policy snapshots,
     # checkpoint and progress rows, also when killed mid-run and resumed
-    from golden.sac_record import FIXTURE, machine, run_case
+    from golden.sac_record import fixture_for, machine, run_case
 
-    recorded = json.loads(FIXTURE.read_text())
-    if recorded["versions"] != machine():
-        pytest.skip(f"digests recorded with {recorded['versions']}, here {machine()}")
+    from mcep.cores import cpu_kind
+
+    # this CPU kind's own digests where recorded (tests/golden/cpu/<kind>/), else the first
+    recorded = json.loads(fixture_for(cpu_kind()).read_text())
+    here = machine() | ({"cpu_kind": cpu_kind()} if "cpu_kind" in recorded["versions"] else {})
+    if recorded["versions"] != here:
+        pytest.skip(f"digests recorded with {recorded['versions']}, here {here}")
     digest = run_case(case, tmp_path / case, interrupted=interrupted)
     expected = recorded["cases"][case]
     assert sorted(digest) == sorted(expected)

@@ -28,9 +28,7 @@ class RunOptions:
     env: str | None = None
     """Gymnasium environment to evaluate in (default: the dataset's own env id; recorded)."""
     max_action: float | None = None
-    """Action bound b: every policy acts in [-b, b] in each dimension (default: the
-    environment's, which must then be that symmetric box; recorded). Actions sent to the
-    environment are still clipped to its own bounds."""
+    """Policies act in [-it, it] (default: the env's bound; recorded)."""
     steps: int = 1_000_000
     """Total number of gradient updates."""
     seeds: tuple[int, ...] = (0,)

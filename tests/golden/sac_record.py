@@ -119,15 +119,27 @@ def machine() -> dict[str, str]:
     }
 
 
-def main() -> int:
+def fixture_for(kind: str | None) -> Path:
+    """The digests of CPU kind ``kind`` (mcep.cores.cpu_kind) where they were recorded on it;
+    else the first ones (their kind was not recorded)."""
+    own = HERE / "cpu" / str(kind) / "sac_collect.json"
+    return own if kind and own.is_file() else FIXTURE
+
+
+def main(argv: list[str]) -> int:
+    """``--cpu-kind KIND``: record that kind's own digests (under cpu/KIND/; the old code may
+    not know mcep.cores.cpu_kind, so the kind is given)."""
     import mcep
 
+    kind = argv[argv.index("--cpu-kind") + 1] if "--cpu-kind" in argv else None
     out = {"recorded_with": "PYTHONPATH=OLD/src python tests/golden/sac_record.py"}
+    if kind:
+        out["recorded_with"] += f" --cpu-kind {kind}"
     src = Path(mcep.__file__).parent
     head = subprocess.run(["git", "-C", src, "rev-parse", "HEAD"], capture_output=True, text=True)
     dirty = subprocess.run(["git", "-C", src, "status", "--porcelain", "."], capture_output=True)
     out["code_commit"] = head.stdout.strip() + (" (modified)" if dirty.stdout.strip() else "")
-    out["versions"] = machine()
+    out["versions"] = machine() | ({"cpu_kind": kind} if kind else {})
     out["cases"] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in CASES:
@@ -136,9 +148,11 @@ def main() -> int:
             assert full == resumed, f"{name}: the resumed run differs from the full one"
             out["cases"][name] = full
             print(name, len(full), "digests")
-    FIXTURE.write_text(json.dumps(out, indent=1) + "\n")
+    path = HERE / "cpu" / kind / "sac_collect.json" if kind else FIXTURE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1) + "\n")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(sys.argv[1:]))

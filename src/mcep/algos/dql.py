@@ -55,12 +55,11 @@ class DQLConfig:
     """DQL: Diffusion-QL hyper-parameters (defaults: the public code, MuJoCo locomotion)."""
 
     eta_target: float = 1.0
-    """eta, the weight of the target policy's Q term against its diffusion BC loss (larger =
-    milder)."""
+    """eta: weight of the target policy's Q term against its BC loss (larger = milder)."""
     actor_lr: float = 3e-4
     """Adam learning rate of the diffusion actor (and, unless overridden, evaluation policies)."""
     critic_lr: float = 3e-4
-    """Adam learning rate of the twin critics."""
+    """Adam lr of the twin critics."""
     hidden: tuple[int, ...] = (256, 256, 256)
     """Hidden layer sizes of the noise network and of each critic (Mish)."""
     t_dim: int = 16
@@ -74,13 +73,13 @@ class DQLConfig:
     discount: float = 0.99
     """Discount factor gamma."""
     tau: float = 0.005
-    """Soft target-update rate of the target critics (every step)."""
+    """Soft-update rate of the target critics."""
     ema_decay: float = 0.995
     """Decay of the EMA actor that feeds the TD target."""
     ema_start: int = 1000
-    """The EMA actor stays at the initial weights before this update index."""
+    """EMA actor frozen before this update."""
     ema_every: int = 5
-    """From ``ema_start`` on, the EMA actor moves every this many updates."""
+    """Updates between EMA actor steps."""
     max_q_backup: bool = False
     """TD target: max over ``backup_samples`` EMA-actor actions (the public code's antmaze
     setting) instead of one."""
