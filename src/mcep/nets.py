@@ -148,6 +148,12 @@ def scale_action(action: jax.Array, max_action: float) -> jax.Array:
     return action if max_action == 1.0 else max_action * action
 
 
+def _bound_log_det(act_dim: int, max_action: float) -> float:
+    """log |det d(max_action u)/du| = act_dim log max_action: what scaling to the bound
+    subtracts from a log-density."""
+    return act_dim * math.log(max_action)
+
+
 def tanh_gaussian_log_prob(
     mean: jax.Array,
     log_std: jax.Array,
@@ -170,7 +176,7 @@ def tanh_gaussian_log_prob(
     normal = -0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
     log_prob = jnp.sum(normal - jnp.log(1.0 - a**2 + eps), axis=-1)
     if max_action != 1.0:
-        log_prob = log_prob - action.shape[-1] * math.log(max_action)
+        log_prob = log_prob - _bound_log_det(action.shape[-1], max_action)
     return log_prob
 
 
@@ -187,9 +193,8 @@ def tanh_gaussian_sample(
     log_det = 2.0 * (jnp.log(2.0) - pre - jax.nn.softplus(-2.0 * pre))
     log_prob = jnp.sum(normal - log_det, axis=-1)
     if max_action != 1.0:
-        action = max_action * action
-        log_prob = log_prob - action.shape[-1] * math.log(max_action)
-    return action, log_prob
+        log_prob = log_prob - _bound_log_det(action.shape[-1], max_action)
+    return scale_action(action, max_action), log_prob
 
 
 def tanh_gaussian_samples(

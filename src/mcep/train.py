@@ -341,13 +341,13 @@ def warn_unless_same_xla_threads(out: Path) -> None:
     import json
 
     try:
-        recorded = json.loads((out / "run.json").read_text()).get("xla_threads")
+        facts = json.loads((out / "run.json").read_text())
+        recorded, kind = facts.get("xla_threads"), facts.get("cpu_kind")
     except (OSError, ValueError, AttributeError):
         return  # no record (a new run, or one from before mcep recorded it)
     warning = use_xla_threads(recorded, str(out))
     if warning:
         print(f"mcep: warning: {warning}", file=sys.stderr)
-    kind = json.loads((out / "run.json").read_text()).get("cpu_kind")
     if kind is not None and kind != cpu_kind():
         print(
             f"mcep: warning: {out} ran on a {kind} CPU and this one is {cpu_kind()}: the resumed "
