@@ -73,6 +73,33 @@ def test_tanh_gaussian_density_in_the_bound_units():
     )
 
 
+@pytest.mark.parametrize("mean", [0.3, 4.0, -6.0])
+def test_acme_tails_hold_their_mass(mean):
+    """Acme's tanh distribution (threshold 0.999): inside the threshold the density is the
+    plain one; each tail scores its mass spread over its width, so the inside integral plus
+    both tails' (width x density) is 1, whether the mean sits inside or far out in a tail."""
+    from scipy.stats import norm
+
+    thr, log_std = 0.999, -0.7
+    m, s = jnp.array([[mean]]), jnp.array([[log_std]])
+    a = jnp.linspace(-thr * B, thr * B, 400_001)[1:-1, None]
+    plain = tanh_gaussian_log_prob(m, s, a, eps=0.0, max_action=B)
+    acme = tanh_gaussian_log_prob(m, s, a, max_action=B, threshold=thr)
+    np.testing.assert_allclose(acme, plain, rtol=2e-5, atol=2e-5)
+    edges = tanh_gaussian_log_prob(m, s, jnp.array([[-B], [B]]), max_action=B, threshold=thr)
+    width = (1 - thr) * B  # each tail's width in the environment's units
+    std, u = math.exp(log_std), math.atanh(thr)
+    hand = (norm.logcdf((-u - mean) / std), norm.logsf((u - mean) / std))  # log tail masses
+    np.testing.assert_allclose(np.asarray(edges) + math.log(width), hand, rtol=1e-4, atol=1e-4)
+    inside = np.trapezoid(np.exp(np.asarray(acme)), np.asarray(a[:, 0]))
+    assert inside + float(np.exp(edges).sum()) * width == pytest.approx(1.0, abs=2e-3)
+    # a dataset action at the bound stays finite where the plain density is astronomical
+    z, floor = jnp.zeros((1, 1)), jnp.full((1, 1), -6.9)
+    at_bound = tanh_gaussian_log_prob(z, floor, jnp.array([[B]]), max_action=B)
+    assert float(at_bound[0]) < -1e6
+    assert np.isfinite(edges).all() and float(edges.min()) > -1e6
+
+
 FAMILIES = ("td3bc", "bc", "awac", "crr", "cql", "iql", "eql", "dql")
 
 

@@ -78,3 +78,44 @@ def test_default_init_under_flax_vmap_gives_distinct_members():
     kernels = np.asarray(params["kernel"])
     assert kernels.shape == (3, 5, 4)
     assert not np.allclose(kernels[0], kernels[1]) and not np.allclose(kernels[1], kernels[2])
+
+
+def test_tanh_gaussian_std_heads_against_hand_computation():
+    """The clipped log-std head and Acme's softplus head, from the same parameters: the same
+    mean; log sigma = clip(x, -20, 2) or log(softplus(x) + min_std), x the head's output."""
+    from helpers import mlp_forward
+
+    from mcep.nets import TanhGaussianActor
+
+    obs = np.random.default_rng(0).standard_normal((5, 3)).astype(np.float32) * 30.0
+    clipped = TanhGaussianActor(2, (4,))
+    params = clipped.init(jax.random.PRNGKey(0), jnp.zeros((1, 3)))
+    p = jax.tree.map(np.asarray, params["params"])
+    h = np.maximum(mlp_forward(p["MLP_0"], obs), 0.0)
+    mean = h @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"]
+    raw = h @ p["Dense_1"]["kernel"] + p["Dense_1"]["bias"]
+    assert raw.max() > 2.0 or raw.min() < -20.0 or np.ptp(raw) > 1.0  # the inputs reach the heads
+
+    m1, ls1 = clipped.apply(params, obs)
+    m2, ls2 = TanhGaussianActor(2, (4,), min_std=1e-3).apply(params, obs)
+    np.testing.assert_allclose(m1, mean, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(m1, m2)
+    np.testing.assert_allclose(ls1, np.clip(raw, -20.0, 2.0), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ls2, np.log(np.logaddexp(0.0, raw) + 1e-3), rtol=1e-5, atol=1e-5)
+    # Far below (head output -30 everywhere): the clip sits at -20 with no gradient to leave
+    # it; the softplus head sits at its floor log(1e-3) and its gradient still points up.
+    low = jax.tree.map(lambda x: x, params)
+    low["params"]["Dense_1"] = {"kernel": jnp.zeros((4, 2)), "bias": jnp.full(2, -30.0)}
+
+    def head(model):
+        return lambda b: model.apply(
+            {"params": {**low["params"], "Dense_1": {**low["params"]["Dense_1"], "bias": b}}},
+            obs,
+        )[1].sum()
+
+    b = low["params"]["Dense_1"]["bias"]
+    np.testing.assert_allclose(
+        TanhGaussianActor(2, (4,), min_std=1e-3).apply(low, obs)[1], np.log(1e-3), rtol=1e-6
+    )
+    assert (np.asarray(jax.grad(head(clipped))(b)) == 0).all()
+    assert (np.asarray(jax.grad(head(TanhGaussianActor(2, (4,), min_std=1e-3)))(b)) > 0).all()

@@ -128,19 +128,25 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
 
 class TanhGaussianActor(nn.Module):
-    """pi(a|s) = tanh(N(mu(s), sigma(s))), state-dependent log-std clipped to [-20, 2]."""
+    """pi(a|s) = tanh(N(mu(s), sigma(s))) with a state-dependent sigma: by default its log
+    clipped to [-20, 2]; with ``min_std`` > 0, sigma = softplus(x) + min_std (Acme's
+    NormalTanhDistribution head: a floor the loss cannot cross, and a gradient everywhere,
+    where the clip's is zero outside its range). Returns (mean, log sigma) either way."""
 
     act_dim: int
     hidden: Sequence[int] = (256, 256)
     log_std_min: float = LOG_STD_MIN
     log_std_max: float = LOG_STD_MAX
+    min_std: float = 0.0
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         h = MLP(self.hidden, activate_final=True)(obs)
         mean = nn.Dense(self.act_dim, kernel_init=default_init())(h)
-        log_std = nn.Dense(self.act_dim, kernel_init=default_init())(h)
-        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+        raw = nn.Dense(self.act_dim, kernel_init=default_init())(h)
+        if self.min_std > 0.0:
+            return mean, jnp.log(jax.nn.softplus(raw) + self.min_std)
+        return mean, jnp.clip(raw, self.log_std_min, self.log_std_max)
 
 
 def scale_action(action: jax.Array, max_action: float) -> jax.Array:
@@ -160,24 +166,50 @@ def tanh_gaussian_log_prob(
     action: jax.Array,
     eps: float = 1e-6,
     max_action: float = 1.0,
+    threshold: float | None = None,
 ) -> jax.Array:
     """log pi(a|s) of a = max_action * tanh(u), u ~ N(mean, exp(log_std)), at ``action`` in
     (-max_action, max_action), summed over dims.
 
     With b = a / max_action: log N(atanh b; mu, sigma) - sum log(1 - b^2) - act_dim log
     max_action; ``b`` is clipped just inside the open interval so dataset actions at exactly
-    the bound stay finite.
+    the bound stay finite. With ``threshold`` (Acme's tanh distribution: 0.999), a dimension
+    with |b| >= threshold scores instead the mean density of its tail,
+    log P(|b| beyond threshold on its side) - log(1 - threshold): an action at the bound
+    then costs what the tail's mass says, not a Gaussian density at atanh(b) -> infinity.
     """
     if max_action != 1.0:
         action = action / max_action
-    a = jnp.clip(action, -1.0 + eps, 1.0 - eps)
-    pre = jnp.arctanh(a)
-    z = (pre - mean) / jnp.exp(log_std)
-    normal = -0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
-    log_prob = jnp.sum(normal - jnp.log(1.0 - a**2 + eps), axis=-1)
+    if threshold is not None:
+        log_prob = _thresholded_log_prob(mean, log_std, action, threshold)
+    else:
+        a = jnp.clip(action, -1.0 + eps, 1.0 - eps)
+        pre = jnp.arctanh(a)
+        z = (pre - mean) / jnp.exp(log_std)
+        normal = -0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
+        log_prob = jnp.sum(normal - jnp.log(1.0 - a**2 + eps), axis=-1)
     if max_action != 1.0:
         log_prob = log_prob - _bound_log_det(action.shape[-1], max_action)
     return log_prob
+
+
+def _thresholded_log_prob(mean, log_std, b, threshold: float) -> jax.Array:
+    """:func:`tanh_gaussian_log_prob` of b in [-1, 1] with Acme's tails beyond ``threshold``."""
+    from jax.scipy.special import log_ndtr
+
+    a = jnp.clip(b, -threshold, threshold)
+    std = jnp.exp(log_std)
+    inside = (
+        -0.5 * ((jnp.arctanh(a) - mean) / std) ** 2
+        - log_std
+        - 0.5 * jnp.log(2.0 * jnp.pi)
+        - jnp.log(1.0 - a**2)
+    )
+    edge, log_width = math.atanh(threshold), math.log(1.0 - threshold)
+    left = log_ndtr((-edge - mean) / std) - log_width
+    right = log_ndtr((mean - edge) / std) - log_width
+    per_dim = jnp.where(a <= -threshold, left, jnp.where(a >= threshold, right, inside))
+    return jnp.sum(per_dim, axis=-1)
 
 
 def tanh_gaussian_sample(

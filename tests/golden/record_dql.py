@@ -95,12 +95,11 @@ def eval_gradients(algo, state, new_state, batch, key) -> list:
     from mcep.mcep import EVAL_STREAM
 
     keys = jax.random.split(jax.random.fold_in(key, EVAL_STREAM), algo.num_eval)
+    grad = jax.jit(jax.grad(algo.base.policy_loss, has_aux=True))  # one compile for all
     out = []
     for k, strength in enumerate(algo.eval_strengths):
         actor = jax.tree.map(lambda x, k=k: x[k], state.eval_actors)
-        grads, info = jax.jit(jax.grad(algo.base.policy_loss, has_aux=True))(
-            actor, new_state.base, batch, keys[k], strength
-        )
+        grads, info = grad(actor, new_state.base, batch, keys[k], strength)
         out.append((info["actor_loss"], grads))
     return out
 

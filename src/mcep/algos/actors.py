@@ -85,13 +85,24 @@ def deterministic_actor(hidden: Sequence[int]) -> BoundActor:
     return BoundActor(lambda spec: DeterministicActor(spec.act_dim, hidden, spec.max_action))
 
 
+# head -> (the std head's floor, 0 = the clipped log-std; the log-prob tail threshold)
+POLICY_HEADS = {"clipped": (0.0, None), "acme": (1e-3, 0.999)}
+
+
 class TanhGaussianPolicy(BoundActor):
     """The tanh-Gaussian actor of AWAC, CRR and CQL, a = max_action * tanh(z); deployed as
     max_action * tanh(mean). Its samples and log-probabilities are in the environment's units
     (``max_action`` from the spec it was initialised for)."""
 
-    def __init__(self, hidden: Sequence[int]):
-        super().__init__(lambda spec: TanhGaussianActor(spec.act_dim, hidden))
+    def __init__(self, hidden: Sequence[int], head: str = "clipped"):
+        """``head``: "clipped" (log-std clipped to [-20, 2]) or "acme" (Acme's
+        NormalTanhDistribution: std = softplus(x) + 1e-3, and log-probabilities with its
+        tails beyond 0.999 of the bound; :class:`~mcep.nets.TanhGaussianActor`,
+        :func:`~mcep.nets.tanh_gaussian_log_prob`)."""
+        if head not in POLICY_HEADS:
+            raise ValueError(f"policy head {head!r}: expected one of {sorted(POLICY_HEADS)}")
+        min_std, self._threshold = POLICY_HEADS[head]
+        super().__init__(lambda spec: TanhGaussianActor(spec.act_dim, hidden, min_std=min_std))
 
     def dist(self, params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         """The pre-tanh Gaussian: (mean, log_std)."""
@@ -114,4 +125,6 @@ class TanhGaussianPolicy(BoundActor):
 
     def log_prob(self, mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
         """log pi(action|s) of (dataset) actions in [-max_action, max_action]."""
-        return tanh_gaussian_log_prob(mean, log_std, action, max_action=self.max_action)
+        return tanh_gaussian_log_prob(
+            mean, log_std, action, max_action=self.max_action, threshold=self._threshold
+        )

@@ -122,10 +122,11 @@ class PolicySampleParts(NamedTuple):
     critic_loss: Callable[..., tuple[jax.Array, Metrics]]
 
 
-def policy_sample_parts(cfg) -> PolicySampleParts:
-    """``cfg``: any config with actor_lr, critic_lr, hidden and discount (AWAC's, CRR's)."""
+def policy_sample_parts(cfg, head: str = "clipped") -> PolicySampleParts:
+    """``cfg``: any config with actor_lr, critic_lr, hidden and discount (AWAC's, CRR's);
+    ``head``: the policy's (:class:`~mcep.algos.actors.TanhGaussianPolicy`)."""
     critic_net = CriticEnsemble(cfg.hidden, num=2)
-    policy = TanhGaussianPolicy(cfg.hidden)
+    policy = TanhGaussianPolicy(cfg.hidden, head)
     return PolicySampleParts(
         optax.adam(cfg.actor_lr),
         optax.adam(cfg.critic_lr),

@@ -30,7 +30,7 @@ objective).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -72,6 +72,10 @@ class CRRConfig:
     normalize_states: bool = False
     """Standardise observations with the dataset's mean and std (the MCEP paper's CRR does
     not)."""
+    policy_head: Literal["clipped", "acme"] = "clipped"
+    """The policies' tanh-Gaussian: "clipped" = log-std clipped to [-20, 2] (AWAC's here);
+    "acme" = Acme's: std = softplus(x) + 1e-3, and dataset actions beyond 0.999 of the bound
+    scored by their tail's mass."""
 
 
 @dataclass(frozen=True)
@@ -96,7 +100,9 @@ class CRRState(NamedTuple):
 def make_crr(cfg: CRRConfig) -> Algorithm:
     beta_target = cfg.beta_target
     # AWAC's parts, its critic loss included: the same TD target and error (module docstring).
-    actor_opt, critic_opt, critic_net, policy, critic_loss = policy_sample_parts(cfg)
+    actor_opt, critic_opt, critic_net, policy, critic_loss = policy_sample_parts(
+        cfg, cfg.policy_head
+    )
     dist, init_actor = policy.dist, policy.init
 
     def init(key: jax.Array, spec: Spec) -> CRRState:
