@@ -42,11 +42,13 @@ def tiny_batch(seed=0, n=6):
     return Batch(*(jnp.asarray(x) for x in (obs, act, rew, nxt, done)))
 
 
-def actor_np(params, obs):
+def actor_np(params, obs, head="clipped"):
     p = params["params"]
     h = relu(mlp_forward(p["MLP_0"], obs))
     mean = h @ np.asarray(p["Dense_0"]["kernel"], np.float64) + np.asarray(p["Dense_0"]["bias"])
     log_std = h @ np.asarray(p["Dense_1"]["kernel"], np.float64) + np.asarray(p["Dense_1"]["bias"])
+    if head == "acme":  # std = softplus(x) + 1e-3
+        return mean, np.log(np.logaddexp(0.0, log_std) + 1e-3)
     return mean, np.clip(log_std, -20.0, 2.0)
 
 
@@ -72,10 +74,23 @@ def sample_np(mean, log_std, key, n=None):
     return np.tanh(u), (normal - np.log(1 - np.tanh(u) ** 2)).sum(-1)
 
 
-def log_prob_np(mean, log_std, a):
-    u = np.arctanh(a)
-    normal = -0.5 * ((u - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi)
-    return (normal - np.log(1 - a**2)).sum(-1)
+def log_prob_np(mean, log_std, a, threshold=None):
+    """log tanh-Gaussian density; with ``threshold``, a dimension at or beyond it scores its
+    tail's mass over the tail's width (Acme's)."""
+    from scipy.stats import norm
+
+    # the clipped head's density: the code's eps of 1e-6 inside the interval and the log
+    lim, eps = (1 - 1e-6, 1e-6) if threshold is None else (threshold, 0.0)
+    inside = np.clip(a, -lim, lim)
+    u = np.arctanh(inside)
+    std = np.exp(log_std)
+    normal = -0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * np.log(2 * np.pi)
+    per = normal - np.log(1 - inside**2 + eps)
+    if threshold is not None:
+        edge, width = np.arctanh(threshold), 1 - threshold
+        per = np.where(a <= -threshold, norm.logcdf((-edge - mean) / std) - np.log(width), per)
+        per = np.where(a >= threshold, norm.logsf((edge - mean) / std) - np.log(width), per)
+    return per.sum(-1)
 
 
 def logsumexp_np(x, axis):
@@ -216,23 +231,29 @@ def test_crr_weights_and_their_clip():
     assert float(jax.grad(lambda x: advantage_weights(x, 1.0, 20.0).sum())(adv).sum()) == 0.0
 
 
+@pytest.mark.parametrize("head", ["acme", "clipped"])
 @pytest.mark.parametrize("beta", [1.0, 0.02])  # 0.02: every weight is ~0 or clipped at 20
-def test_crr_policy_loss_matches_hand_computation(cql_state, beta):
+def test_crr_policy_loss_matches_hand_computation(cql_state, beta, head):
     from mcep.algos.crr import CRRState
 
-    cfg = CRRConfig(hidden=CQL_CFG.hidden)
+    cfg = CRRConfig(hidden=CQL_CFG.hidden, policy_head=head)
     algo = bind(make_crr(cfg), SPEC)
     # CRR's actor and critics are the same networks as CQL's: borrow initialised ones.
     state = CRRState(cql_state.critic, cql_state.critic_target, (), cql_state.actor, ())
     batch = tiny_batch(1)
+    # data actions at and beyond Acme's threshold (0.999) of the bound: its tails
+    act = np.asarray(batch.actions).copy()
+    act[0, 0], act[1, -1] = 0.9995, -1.0
+    batch = batch._replace(actions=jnp.asarray(act))
     key = jax.random.PRNGKey(9)
-    obs, act = np.asarray(batch.observations), np.asarray(batch.actions)
-    mean, log_std = actor_np(state.actor, obs)
+    obs = np.asarray(batch.observations)
+    mean, log_std = actor_np(state.actor, obs, head)
     samples, _ = sample_np(mean, log_std, key, cfg.num_samples)  # m = 4 draws per state
     value = q_np(state.critic, obs, samples).min(0).mean(0)
     adv = q_np(state.critic, obs, act).min(0) - value
     w = np.minimum(np.exp(adv / beta), 20.0)
-    expected = -(w * log_prob_np(mean, log_std, act)).mean()
+    threshold = 0.999 if head == "acme" else None
+    expected = -(w * log_prob_np(mean, log_std, act, threshold)).mean()
     loss, info = algo.policy_loss(state.actor, state, batch, key, beta)
     assert float(loss) == pytest.approx(expected, rel=1e-4)
     assert float(info["weight_mean"]) == pytest.approx(w.mean(), rel=1e-4)

@@ -167,3 +167,31 @@ def test_run_options_and_algorithm_fields_never_share_a_name():
     for name, e in entries().items():
         clash = set(RUN_FIELDS) & {f.name for f in fields(e.config)}
         assert not clash, (name, clash)
+
+
+def test_a_new_default_applies_to_new_runs_only(tmp_path):
+    """CRR's policy head became Acme's: a new run and a sweep job without the setting get it,
+    a run recorded before the setting existed loads with the head it ran with."""
+    import dataclasses
+    import json
+
+    from mcep.config import from_json
+    from mcep.registry import default_config
+    from mcep.rundir import load_run_config
+
+    assert default_config("crr-mcep").policy_head == "acme"
+    job = {"algo": "crr-mcep", "dataset": "data/x.hdf5", "beta_target": 1.0}
+    assert from_json(job).params.policy_head == "acme"  # a sweep job's settings
+    cfg = from_json(job)
+    record = {"algo": "crr-mcep", **dataclasses.asdict(cfg.run), **dataclasses.asdict(cfg.params)}
+    record = json.loads(json.dumps(record))
+    (tmp_path / "config.json").write_text(json.dumps(record))
+    assert load_run_config(tmp_path).params.policy_head == "acme"  # recorded: kept
+    del record["policy_head"]
+    (tmp_path / "config.json").write_text(json.dumps(record))
+    assert load_run_config(tmp_path).params.policy_head == "clipped"  # recorded before
+    # a family without the setting is left alone (from_json would refuse a foreign key)
+    awac = from_json({"algo": "awac", "dataset": "data/x.hdf5"})
+    record = {"algo": "awac", **dataclasses.asdict(awac.run), **dataclasses.asdict(awac.params)}
+    (tmp_path / "config.json").write_text(json.dumps(record))
+    assert load_run_config(tmp_path).params == awac.params

@@ -243,6 +243,25 @@ def _typed(cls: type, d: dict) -> dict:
     return out
 
 
+# Settings added after runs were recorded without them, with the value those runs ran with
+# (a new default applies to new runs only): CRR's policy head became Acme's in mcep 0.2.
+RECORD_DEFAULTS = {"policy_head": "clipped"}
+
+
+def with_record_defaults(record: dict) -> dict:
+    """A run's config.json with :data:`RECORD_DEFAULTS` filled in where its algorithm has the
+    setting and the record lacks it (records before 0.2: :func:`from_legacy_json`)."""
+    from mcep.registry import entries
+
+    if not isinstance(record, dict) or is_legacy(record):
+        return record
+    found = entries().get(record.get("algo"))
+    if found is None:  # no or an unknown algorithm: from_json says so
+        return record
+    own = {f.name for f in dataclasses.fields(found.config)}
+    return {**{k: v for k, v in RECORD_DEFAULTS.items() if k in own}, **record}
+
+
 def from_json(d: dict, where: str = "config") -> TrainConfig:
     """A :class:`TrainConfig` from its flat record (or a sweep job's settings). Records of
     mcep before 0.2 (nested per-family tables, nulls) are converted (``from_legacy_json``)."""
@@ -328,6 +347,7 @@ def from_legacy_json(d: dict) -> TrainConfig:
             values[new] = default if given is None else given
     if "eval_actor_lr" in own:
         values["eval_actor_lr"] = d.get("eval_actor_lr")
+    values |= {k: v for k, v in RECORD_DEFAULTS.items() if k in own and k not in values}
     if "reward_scale" in own:
         values["reward_scale"] = d.get("reward_scale", True)
     if "top_fraction" in own:

@@ -54,14 +54,14 @@ def read_facts(directory: Path) -> dict:
 
 def load_run_config(directory: str | Path) -> TrainConfig:
     """A run's config, resolved as it ran (older records included: see mcep.config)."""
-    from mcep.config import from_json, resolve
+    from mcep.config import from_json, resolve, with_record_defaults
 
     directory = Path(directory)
     path = directory / "config.json"
     if not path.is_file():
         raise UserError(f"{directory}: not a run directory (no config.json)")
     try:
-        cfg = from_json(json.loads(path.read_text()), where=str(path))
+        cfg = from_json(with_record_defaults(json.loads(path.read_text())), where=str(path))
     except (json.JSONDecodeError, TypeError, KeyError) as err:
         raise UserError(f"{path}: unreadable run config ({err})") from None
     if cfg.run.max_action is None:

@@ -61,7 +61,8 @@ TODAY_FLAGS: dict[str, list[str]] = {
     "dql-mcep": ["--eta-eval", "2", "4"],
     "iql-mcep": ["--beta-eval", "5", "10"],
     "eql-mcep": ["--beta-eval", "5", "10"],
-    "crr-mcep": ["--beta-eval", "0.3", "0.6"],
+    # the policy head these rows ran with (CRR's default became Acme's head since)
+    "crr-mcep": ["--beta-eval", "0.3", "0.6", "--policy-head", "clipped"],
     "cql": [],
     "bc": [],
     "bc-10": ["--top-fraction", "0.2"],

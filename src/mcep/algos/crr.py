@@ -18,6 +18,13 @@ with Q the pessimistic min of the two critics. The policy step runs every update
 critic step and against the updated critic (as the jaxrl-based AWAC here; Acme computes both
 from the same parameters). Deployment: max_action * tanh(mean).
 
+The tanh-Gaussian is Acme's (``policy_head="acme"``, the default): std = softplus(x) + 1e-3,
+and a dataset action beyond 0.999 of the bound scored by the log of its tail's mean density.
+The other head, the log-std clipped to [-20, 2] of AWAC here (``"clipped"``; CRR's only one
+before, and what runs recorded without the setting ran with), let rows whose std sat at the
+clip, where the clip passes no gradient, cost z^2 ~ 1e19 on Humanoid-v5 and swamp the rest
+of the batch (results/humanoid-v5/checks/).
+
 MCEP strength: beta. beta -> infinity gives w = 1, plain behaviour cloning (the strongest
 constraint); small beta puts all the weight on the highest-advantage data actions, so *smaller
 beta is milder*, exactly like AWAC's lambda. The target policy uses beta = 1.0 (the paper's
@@ -72,7 +79,7 @@ class CRRConfig:
     normalize_states: bool = False
     """Standardise observations with the dataset's mean and std (the MCEP paper's CRR does
     not)."""
-    policy_head: Literal["clipped", "acme"] = "clipped"
+    policy_head: Literal["clipped", "acme"] = "acme"
     """The policies' tanh-Gaussian: "clipped" = log-std clipped to [-20, 2] (AWAC's here);
     "acme" = Acme's: std = softplus(x) + 1e-3, and dataset actions beyond 0.999 of the bound
     scored by their tail's mass."""
