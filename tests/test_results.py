@@ -283,11 +283,20 @@ def test_humanoid_state_check_sets_raw_beside_standardised_iql(tmp_path):
            "steps": 30, "seeds": [0]}  # fmt: skip
     _write_job(root / "checks" / "crr-states" / "raw", crr, [_row(10, 0, "target", 1.0, -1.0,
                60.0, "beta")])  # fmt: skip
+    # a later check: bounded actions (run.json), Acme's head, standardised states, beta 1e6
+    later = {**crr, "policy_head": "acme", "normalize_states": True, "beta_target": 1e6}
+    _write_job(root / "checks" / "crr-states" / "x", later, [_row(10, 0, "target", 1e6,
+                     -0.5, 70.0, "beta")])  # fmt: skip
+    (root / "checks" / "crr-states" / "x" / "run.json").write_text('{"action_bound": 0.4}')
     crr_page = root / "checks" / "crr-raw-states.md"
     assert crr_page in write_comparison(root)
     crr_text = crr_page.read_text()
-    assert crr_text.startswith("# CRR on raw and on standardised Humanoid-v5 states")
-    assert "| 10 | 60 (-1.0) |" in crr_text and "900" not in crr_text  # IQL's jobs stay out
+    assert crr_text.startswith("# CRR on Humanoid-v5: states, policy head and action bound")
+    assert (
+        "| update | (1) raw states, clipped head, actions in [-1, 1] | (2) standardised states, "
+        "acme head, actions in +-0.4, beta 1e+06 |" in crr_text
+    )
+    assert "| 10 | 60 (-1.0) | 70 (-0.5) |" in crr_text and "900" not in crr_text
     assert "seed 0, beta 1, 30 updates asked, last logged update 10" in crr_text
     # no check committed: no page
     (root / "checks" / "iql-states" / "raw" / "config.json").unlink()

@@ -257,18 +257,39 @@ _WHY_IQL = (
 _WHY_CRR = (
     "CRR (the MCEP paper's: raw states) against CRR on standardised observations "
     "(`--normalize-states`) on Humanoid-v5, whose contact-force features span a range orders "
-    "of magnitude wider than the other features (`obs-scale.json` beside this file); "
-    "`crr-states/README.md` says what these runs are for."
+    "of magnitude wider than the other features (`obs-scale.json` beside this file), and "
+    "against the changes made since the first checks: policies in the environment's action "
+    "bound (+-0.4) rather than in [-1, 1], and Acme's tanh-Gaussian head (`--policy-head "
+    "acme`) rather than the clipped log-std; `crr-states/README.md` says what these runs are "
+    "for. Each column says its states, head and actions."
 )
-# algo -> (its name, what the page is for)
-STATE_CHECKS = {"iql": ("IQL", _WHY_IQL), "crr": ("CRR", _WHY_CRR)}
+# algo -> (its name, what the page is for, its title)
+STATE_CHECKS = {
+    "iql": ("IQL", _WHY_IQL, "IQL on raw and on standardised Humanoid-v5 states"),
+    "crr": ("CRR", _WHY_CRR, "CRR on Humanoid-v5: states, policy head and action bound"),
+}
+
+
+def check_label(job: Path, c: dict, algo: str) -> str:
+    """A state check's column: its states and, for CRR, its policy head (recorded before the
+    setting: clipped), its actions (run.json's action_bound; none: [-1, 1]) and a beta other
+    than 1."""
+    parts = ["standardised states" if c.get("normalize_states") else "raw states"]
+    if algo == "crr":
+        facts = json.loads((job / "run.json").read_text()) if (job / "run.json").is_file() else {}
+        bound = facts.get("action_bound")
+        parts.append(f"{c.get('policy_head', 'clipped')} head")
+        parts.append("actions in [-1, 1]" if bound is None else f"actions in +-{bound:g}")
+        if c.get("beta_target", 1.0) != 1.0:
+            parts.append(f"beta {c['beta_target']:g}")
+    return ", ".join(parts)
 
 
 def state_check(root: Path, algo: str) -> str | None:
     """``algo`` on raw against standardised Humanoid-v5 states: the target policy's return at
     every evaluation of each job under ``root/checks/<algo>-states/`` and of the comparison's
     own ``algo`` jobs on the same datasets and seeds (None: no check committed)."""
-    name, why = STATE_CHECKS[algo]
+    name, why, title = STATE_CHECKS[algo]
     checks = [p.parent for p in sorted((root / CHECKS / f"{algo}-states").glob("*/config.json"))]
     if not checks:
         return None
@@ -280,8 +301,7 @@ def state_check(root: Path, algo: str) -> str | None:
             configs[path.parent] = c
     labels, returns, notes = [], defaultdict(dict), []
     for i, (job, c) in enumerate(configs.items(), 1):
-        states = "standardised" if c.get("normalize_states") else "raw"
-        label = f"({i}) {states} states"
+        label = f"({i}) {check_label(job, c, algo)}"
         labels.append(label)
         rows = read_metrics(job / "metrics.jsonl")
         for r in rows:
@@ -298,7 +318,7 @@ def state_check(root: Path, algo: str) -> str | None:
     table = [[str(step), *(returns[step].get(k, "") for k in labels)] for step in sorted(returns)]
     text = "\n\n".join(
         [
-            f"# {name} on raw and on standardised Humanoid-v5 states",
+            f"# {title}",
             why + " Cells: the target policy's mean return over the evaluation's episodes "
             "(normalised score in brackets), by update.",
             markdown_table(["update", *labels], table),
