@@ -102,20 +102,16 @@ def test_tanh_gaussian_std_heads_against_hand_computation():
     np.testing.assert_array_equal(m1, m2)
     np.testing.assert_allclose(ls1, np.clip(raw, -20.0, 2.0), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(ls2, np.log(np.logaddexp(0.0, raw) + 1e-3), rtol=1e-5, atol=1e-5)
+
     # Far below (head output -30 everywhere): the clip sits at -20 with no gradient to leave
     # it; the softplus head sits at its floor log(1e-3) and its gradient still points up.
-    low = jax.tree.map(lambda x: x, params)
-    low["params"]["Dense_1"] = {"kernel": jnp.zeros((4, 2)), "bias": jnp.full(2, -30.0)}
+    def far_below(bias):
+        head = {"kernel": jnp.zeros((4, 2)), "bias": bias}
+        return {"params": {**params["params"], "Dense_1": head}}
 
-    def head(model):
-        return lambda b: model.apply(
-            {"params": {**low["params"], "Dense_1": {**low["params"]["Dense_1"], "bias": b}}},
-            obs,
-        )[1].sum()
-
-    b = low["params"]["Dense_1"]["bias"]
-    np.testing.assert_allclose(
-        TanhGaussianActor(2, (4,), min_std=1e-3).apply(low, obs)[1], np.log(1e-3), rtol=1e-6
-    )
-    assert (np.asarray(jax.grad(head(clipped))(b)) == 0).all()
-    assert (np.asarray(jax.grad(head(TanhGaussianActor(2, (4,), min_std=1e-3)))(b)) > 0).all()
+    b = jnp.full(2, -30.0)
+    softplus = TanhGaussianActor(2, (4,), min_std=1e-3)
+    np.testing.assert_allclose(softplus.apply(far_below(b), obs)[1], np.log(1e-3), rtol=1e-6)
+    for model, moves in ((clipped, False), (softplus, True)):
+        grad = jax.grad(lambda x, m=model: m.apply(far_below(x), obs)[1].sum())(b)
+        assert (np.asarray(grad) > 0).all() if moves else (np.asarray(grad) == 0).all()

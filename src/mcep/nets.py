@@ -184,13 +184,17 @@ def tanh_gaussian_log_prob(
         log_prob = _thresholded_log_prob(mean, log_std, action, threshold)
     else:
         a = jnp.clip(action, -1.0 + eps, 1.0 - eps)
-        pre = jnp.arctanh(a)
-        z = (pre - mean) / jnp.exp(log_std)
-        normal = -0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
-        log_prob = jnp.sum(normal - jnp.log(1.0 - a**2 + eps), axis=-1)
+        log_prob = jnp.sum(_tanh_log_density(mean, log_std, a, eps), axis=-1)
     if max_action != 1.0:
         log_prob = log_prob - _bound_log_det(action.shape[-1], max_action)
     return log_prob
+
+
+def _tanh_log_density(mean, log_std, a, eps: float) -> jax.Array:
+    """Per dimension, log N(atanh a; mean, exp(log_std)) - log(1 - a^2 + eps), a in (-1, 1)."""
+    z = (jnp.arctanh(a) - mean) / jnp.exp(log_std)
+    normal = -0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
+    return normal - jnp.log(1.0 - a**2 + eps)
 
 
 def _thresholded_log_prob(mean, log_std, b, threshold: float) -> jax.Array:
@@ -199,12 +203,7 @@ def _thresholded_log_prob(mean, log_std, b, threshold: float) -> jax.Array:
 
     a = jnp.clip(b, -threshold, threshold)
     std = jnp.exp(log_std)
-    inside = (
-        -0.5 * ((jnp.arctanh(a) - mean) / std) ** 2
-        - log_std
-        - 0.5 * jnp.log(2.0 * jnp.pi)
-        - jnp.log(1.0 - a**2)
-    )
+    inside = _tanh_log_density(mean, log_std, a, 0.0)
     edge, log_width = math.atanh(threshold), math.log(1.0 - threshold)
     left = log_ndtr((-edge - mean) / std) - log_width
     right = log_ndtr((mean - edge) / std) - log_width

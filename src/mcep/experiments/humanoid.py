@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mcep.config import with_record_defaults
 from mcep.envs.scores import DATASET_SOURCE
 from mcep.experiments.table1 import (
     cell,
@@ -263,10 +264,10 @@ _WHY_CRR = (
     "acme`) rather than the clipped log-std; `crr-states/README.md` says what these runs are "
     "for. Each column says its states, head and actions."
 )
-# algo -> (its name, what the page is for, its title)
+# algo -> (what the page is for, its title)
 STATE_CHECKS = {
-    "iql": ("IQL", _WHY_IQL, "IQL on raw and on standardised Humanoid-v5 states"),
-    "crr": ("CRR", _WHY_CRR, "CRR on Humanoid-v5: states, policy head and action bound"),
+    "iql": (_WHY_IQL, "IQL on raw and on standardised Humanoid-v5 states"),
+    "crr": (_WHY_CRR, "CRR on Humanoid-v5: states, policy head and action bound"),
 }
 
 
@@ -278,7 +279,7 @@ def check_label(job: Path, c: dict, algo: str) -> str:
     if algo == "crr":
         facts = json.loads((job / "run.json").read_text()) if (job / "run.json").is_file() else {}
         bound = facts.get("action_bound")
-        parts.append(f"{c.get('policy_head', 'clipped')} head")
+        parts.append(f"{with_record_defaults(c)['policy_head']} head")
         parts.append("actions in [-1, 1]" if bound is None else f"actions in +-{bound:g}")
         if c.get("beta_target", 1.0) != 1.0:
             parts.append(f"beta {c['beta_target']:g}")
@@ -289,7 +290,7 @@ def state_check(root: Path, algo: str) -> str | None:
     """``algo`` on raw against standardised Humanoid-v5 states: the target policy's return at
     every evaluation of each job under ``root/checks/<algo>-states/`` and of the comparison's
     own ``algo`` jobs on the same datasets and seeds (None: no check committed)."""
-    name, why, title = STATE_CHECKS[algo]
+    why, title = STATE_CHECKS[algo]
     checks = [p.parent for p in sorted((root / CHECKS / f"{algo}-states").glob("*/config.json"))]
     if not checks:
         return None
