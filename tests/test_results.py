@@ -548,3 +548,43 @@ def test_jobs_on_a_remade_dataset_are_named(tmp_path):
     assert "card 2003 episodes, mean return 1435.2; this copy 2005 episodes, 1426.5" in note
     assert "td3bc-mcep" not in note
     assert remade_note({}) == ""
+
+
+def test_a_cell_whose_seeds_read_different_dataset_copies_is_marked(tmp_path):
+    """Seeds on two copies of a dataset (one remade on another CPU kind) are pooled in a cell,
+    so the cell is marked and the note says why; seeds on one copy are not marked."""
+    from mcep.experiments.table1 import write_all
+
+    root = tmp_path / "table1-v5"
+    for seed, episodes in ((0, 1619), (1, 1619), (2, 1186)):
+        rows = [_row(20, seed, "target", 2.5, 10.0 + seed, 0.0)]
+        rows += [_row(20, seed, "evaluation", a, 20.0 + seed, 0.0) for a in (1, 2.5, 10, 30, 100)]
+        job = _write_job(
+            root / "td3bc-mcep" / f"dataset=hopper-medium-replay-v5__seeds={seed}",
+            {"algo": "td3bc-mcep", "dataset": "data/hopper-medium-replay-v5.hdf5"},
+            rows,
+        )
+        facts = {"dataset": {"episodes": episodes, "return_mean": 300.0 + episodes / 10}}
+        (job / "run.json").write_text(json.dumps(facts))
+    for seed in (0, 1):  # both seeds of walker2d on one copy
+        rows = [_row(20, seed, "target", 2.5, 5.0, 0.0), _row(20, seed, "evaluation", 10, 6.0, 0.0)]
+        job = _write_job(
+            root / "td3bc-mcep" / f"dataset=walker2d-medium-replay-v5__seeds={seed}",
+            {"algo": "td3bc-mcep", "dataset": "data/walker2d-medium-replay-v5.hdf5"},
+            rows,
+        )
+        (job / "run.json").write_text(json.dumps({"dataset": {"episodes": 9, "return_mean": 1.0}}))
+    write_all(root)
+    table = (root / "table1.md").read_text()
+    hop = next(ln for ln in table.splitlines() if ln.startswith("| hopper-medium-replay-v5 |"))
+    assert "| 11.0 +- 0.6 (3) * | 21.0 +- 0.6 (3) * |" in hop
+    walker = next(ln for ln in table.splitlines() if ln.startswith("| walker2d-medium-replay"))
+    assert "| 5.0 +- 0.0 (2) | 6.0 +- 0.0 (2) |" in walker
+    assert "*: the cell's seeds read different copies of the dataset" in table
+    claims = (root / "claims.md").read_text()
+    assert "- hopper-medium-replay-v5 * (TD3BC-MCEP, last score" in claims
+    # without the seed on the remade copy, the cell reads one copy and is not marked
+    (root / "td3bc-mcep" / "dataset=hopper-medium-replay-v5__seeds=2").rename(tmp_path / "gone")
+    write_all(root)
+    table = (root / "table1.md").read_text()
+    assert "*: the cell's seeds" not in table and "(2) *" not in table

@@ -68,8 +68,23 @@ def load_family(root: Path, family: str) -> dict[str, list[dict]]:
         key = dataset_label(config)
         if family == "td3bc":
             key = (key, float(config["alpha_target"]))
-        found[key] += read_metrics(job.parent / "metrics.jsonl")
+        copy = dataset_copy(job.parent / "run.json")
+        found[key] += [{**r, COPY: copy} for r in read_metrics(job.parent / "metrics.jsonl")]
     return dict(found)
+
+
+COPY = "dataset_copy"  # the key load_family adds to each row: which copy of its dataset it read
+
+
+def dataset_copy(run_json: Path) -> tuple | None:
+    """The copy of its dataset a job read, as its run.json records it: (episodes, mean return
+    to 0.1), or None when the record has no statistics (then it counts as one unknown copy)."""
+    facts = {}
+    if run_json.is_file():
+        facts = json.loads(run_json.read_text()).get("dataset") or {}
+    if "episodes" not in facts:
+        return None
+    return facts["episodes"], round(facts["return_mean"], 1)
 
 
 def remade_datasets(root: Path, cards: Path) -> dict[str, dict]:
@@ -81,14 +96,12 @@ def remade_datasets(root: Path, cards: Path) -> dict[str, dict]:
     which copy it read (its episodes and mean return)."""
     out: dict[str, dict] = {}
     for run in sorted(root.glob("*/*/run.json")):
-        config = json.loads((run.parent / "config.json").read_text())
-        name, facts = dataset_label(config), json.loads(run.read_text()).get("dataset") or {}
-        card_path = cards / f"{name}.json"
-        if not card_path.is_file() or "episodes" not in facts:
+        name = dataset_label(json.loads((run.parent / "config.json").read_text()))
+        card_path, got = cards / f"{name}.json", dataset_copy(run)
+        if not card_path.is_file() or got is None:
             continue
         card = json.loads(card_path.read_text())
         want = (card["episodes"], round(card["return_mean"], 1))
-        got = (facts["episodes"], round(facts["return_mean"], 1))
         if got != want:
             entry = out.setdefault(name, {"card": want, "jobs": defaultdict(list)})
             entry["jobs"][got].append(f"{run.parent.parent.name}/{run.parent.name}")
@@ -103,8 +116,9 @@ def remade_note(remade: dict[str, dict]) -> str:
         "Dataset copies: the jobs below read a remake of their dataset whose statistics differ "
         "from its card in `results/datasets/` (remade with `mcep data make` on another kind of "
         "CPU, where the behaviour policy's rollouts agree to rounding, not bit for bit, and so "
-        "part ways: the same recipe and policy, another sample of it). Each job's run.json "
-        "records the copy it read."
+        "part ways: the same recipe and policy, another sample of it; a medium-replay remake "
+        "re-runs the SAC training itself, which parts ways early, so its copy can differ "
+        "widely). Each job's run.json records the copy it read."
     ]
     for name, entry in sorted(remade.items()):
         (ce, cm) = entry["card"]
@@ -138,10 +152,8 @@ def with_mcep_target(plain: dict, mcep: dict) -> dict:
     return out
 
 
-def scores(
-    rows: list[dict], role: str, strength: float, which: str = "last", key: str = "normalized_score"
-) -> list[float]:
-    """Per healthy seed, the last (or best) normalised score (or ``key``) of one policy."""
+def seed_rows(rows: list[dict], role: str, strength: float) -> dict[int, list[dict]]:
+    """Healthy seed -> the evaluation rows of one policy, by step."""
     gone = diverged_seeds(rows)
     mine = [
         r
@@ -150,14 +162,44 @@ def scores(
         and abs(r["strength"] - strength) < 1e-9
         and r["seed"] not in gone
     ]
-    if not mine:
-        return []
+    return {
+        seed: sorted((r for r in mine if r["seed"] == seed), key=lambda r: r["step"])
+        for seed in sorted({r["seed"] for r in mine})
+    }
+
+
+def scores(
+    rows: list[dict], role: str, strength: float, which: str = "last", key: str = "normalized_score"
+) -> list[float]:
+    """Per healthy seed, the last (or best) normalised score (or ``key``) of one policy."""
     out = []
-    for seed in sorted({r["seed"] for r in mine}):
-        seq = sorted((r for r in mine if r["seed"] == seed), key=lambda r: r["step"])
+    for seq in seed_rows(rows, role, strength).values():
         vals = [r[key] for r in seq]
         out.append(vals[-1] if which == "last" else max(vals))
     return out
+
+
+MIXED = "*"  # after a cell whose seeds read different copies of its dataset
+MIXED_NOTE = (
+    f"{MIXED}: the cell's seeds read different copies of the dataset (see Dataset copies): "
+    "its mean and standard error pool two samples of the recipe, not seeds on one dataset."
+)
+
+
+def mixed_copies(rows: list[dict], role: str, strength: float) -> bool:
+    """Whether the seeds behind a cell of ``scores`` read more than one copy of the dataset."""
+    return len({seq[-1].get(COPY) for seq in seed_rows(rows, role, strength).values()}) > 1
+
+
+def any_mixed(fams: dict) -> bool:
+    """Whether any family's jobs on one dataset (and alpha) read more than one of its copies."""
+    return any(len({r.get(COPY) for r in rows}) > 1 for f in fams.values() for rows in f.values())
+
+
+def score_cell(rows: list[dict], role: str, strength: float, which: str = "last") -> str:
+    """:func:`cell` of :func:`scores`, marked when its seeds read different dataset copies."""
+    text = cell(scores(rows, role, strength, which))
+    return f"{text} {MIXED}" if mixed_copies(rows, role, strength) else text
 
 
 def final_step(rows: list[dict]) -> int | None:
@@ -181,7 +223,7 @@ def table1(fams: dict, which: str) -> str:
         row = [d]
         for col, (fam, role, s) in TABLE1.items():
             vals = scores(fams[fam].get(d, []), role, s, which)
-            row.append(cell(vals))
+            row.append(score_cell(fams[fam].get(d, []), role, s, which))
             if vals:
                 means[col].append(float(np.mean(vals)))
         rows.append(row)
@@ -199,12 +241,12 @@ def strength_table(fams: dict) -> str:
     rows = []
     for d in DATASETS:
         rows_d = fams["td3bc-mcep"].get(d, [])
-        row = [d, cell(scores(rows_d, "target", 2.5))]
-        row += [cell(scores(rows_d, "evaluation", a)) for a in TD3BC_EVAL]
+        row = [d, score_cell(rows_d, "target", 2.5)]
+        row += [score_cell(rows_d, "evaluation", a) for a in TD3BC_EVAL]
         for a in STABLE_Q_ALPHAS:
             plain = fams["td3bc"].get((d, a), [])
             verdict = stable_q(plain)
-            row.append("-" if verdict is None else f"{cell(scores(plain, 'target', a))} {verdict}")
+            row.append("-" if verdict is None else f"{score_cell(plain, 'target', a)} {verdict}")
         rows.append(row)
     return markdown_table(header, rows)
 
@@ -226,8 +268,8 @@ def ablation_table(fams: dict) -> str:
     rows = []
     for d in DATASETS:
         t, a = fams["td3bc-mcep"].get(d, []), fams["awac-mcep"].get(d, [])
-        row = [d, *(cell(scores(t, "evaluation", s)) for s in (1.0, 2.5, 10.0))]
-        row += [cell(scores(a, "evaluation", s)) for s in AWAC_EVAL]
+        row = [d, *(score_cell(t, "evaluation", s) for s in (1.0, 2.5, 10.0))]
+        row += [score_cell(a, "evaluation", s) for s in AWAC_EVAL]
         rows.append(row)
     return markdown_table(header, rows)
 
@@ -560,8 +602,10 @@ def claims(fams: dict, inference: list[dict]) -> str:
             interior = best[0] not in (TD3BC_EVAL[0], TD3BC_EVAL[-1])
             verdict = "supported (an interior alpha is best)" if interior else "not supported"
             listed = ", ".join(f"{a:g}: {v:.1f}" for a, v in pts)
+            mixed = f" {MIXED}" if mixed_copies(rows, "evaluation", TD3BC_EVAL[0]) else ""
             lines.append(
-                f"- {d} (TD3BC-MCEP, last score by alpha^e: {listed}): best {best[0]:g}, {verdict}"
+                f"- {d}{mixed} (TD3BC-MCEP, last score by alpha^e: {listed}): best {best[0]:g}, "
+                f"{verdict}"
             )
             interiors.append(interior)
     if not found:
@@ -633,6 +677,8 @@ def write_all(root: str | Path = "results/table1-v5") -> list[Path]:
     copies = remade_note(remade_datasets(root, root.parent / "datasets"))
     if copies:
         note = f"{note}\n\n{copies}"
+    if any_mixed(fams):
+        note = f"{note}\n\n{MIXED_NOTE}"
     what = (
         "Cells: normalised score, mean +- standard error over seeds (their number in brackets; "
         "one seed: no error); "
