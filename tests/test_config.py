@@ -195,3 +195,28 @@ def test_a_new_default_applies_to_new_runs_only(tmp_path):
     record = {"algo": "awac", **dataclasses.asdict(awac.run), **dataclasses.asdict(awac.params)}
     (tmp_path / "config.json").write_text(json.dumps(record))
     assert load_run_config(tmp_path).params == awac.params
+
+
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("policy_head", "acmee", "policy_head = 'acmee': expected one of 'clipped', 'acme'"),
+        ("eval_selection", "best", "expected one of 'softmax', 'argmax', 'sample'"),
+        ("hidden", 256, "hidden = 256: expected a list"),
+        ("hidden", [256, "x"], "hidden = [256, 'x']: expected a list of an integer"),
+        ("max_action", "one", "max_action = 'one': expected a number"),
+        ("env", 5, "env = 5: expected a string"),
+    ],
+)
+def test_a_record_or_sweep_value_of_the_wrong_kind_is_one_error(key, value, message):
+    """Values from a config.json or a sweep file skip the command line's parser; the same
+    kinds are checked (a Literal's choices, lists, numbers, strings), and None where allowed."""
+    from mcep.errors import UserError
+
+    algo = "dql-mcep" if key == "eval_selection" else "crr-mcep"
+    with pytest.raises(UserError) as err:
+        from_json({"algo": algo, "dataset": "data/x.hdf5", key: value}, where="s.toml: job 0")
+    assert message in str(err.value)
+    assert str(err.value).startswith("s.toml: job 0: ") and "\n" not in str(err.value)
+    ok = from_json({"algo": "crr-mcep", "dataset": "d", "max_action": None, "beta_target": 2})
+    assert ok.run.max_action is None and ok.params.beta_target == 2

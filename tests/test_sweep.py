@@ -79,6 +79,16 @@ def test_jobs_names_and_order(tmp_path):
         ("alpha_target = [2.5]", "stepz = 3", "'stepz' is not a setting of td3bc-mcep"),
         ("lambda_eval = [[0.5]]", "", "'lambda_eval' is not a setting of td3bc-mcep"),
         ('algo = ["td3bc"]', "", "'alpha_eval' is not a setting of td3bc"),
+        # values the command line's parser would refuse (a sweep's skip it)
+        ('alpha_target = ["mild"]', "", "alpha_target = 'mild': expected a number"),
+        ("alpha_target = [true]", "", "alpha_target = True: expected a number"),
+        ("alpha_target = [2.5]", "keep_checkpoints = 2.5", "= 2.5: expected an integer"),
+        ("alpha_target = [2.5]", "normalize_states = 1", "= 1: expected true or false"),
+        (
+            "alpha_target = [2.5]",
+            'logger = ["tensorbord"]',
+            "logger = ['tensorbord']: expected a list of one of 'tensorboard', 'wandb'",
+        ),
     ],
 )
 def test_bad_sweep_files_give_one_line_errors(tmp_path, grid, extra, message):

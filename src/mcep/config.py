@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import types
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal, get_type_hints
+from typing import Annotated, Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import tyro
 
@@ -232,6 +233,46 @@ def to_json(cfg: TrainConfig) -> dict:
     }
 
 
+def expected_kind(hint: Any, value: Any) -> str | None:
+    """None when ``value`` (from JSON or TOML) fits the field type ``hint``; else what the
+    field takes, for the error message. Integers pass as floats; bools only as bools."""
+    origin, args = get_origin(hint), get_args(hint)
+    if origin is Annotated:
+        return expected_kind(args[0], value)
+    if origin in (Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        wants = [expected_kind(a, value) for a in args if a is not type(None)]
+        return None if None in wants else " or ".join(w for w in wants if w)
+    if origin is Literal:
+        return None if value in args else "one of " + ", ".join(map(repr, args))
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            return "a list"
+        bad = [w for w in (expected_kind(args[0], v) for v in value) if w]
+        return f"a list of {bad[0]}" if bad else None
+    if hint is bool:
+        return None if isinstance(value, bool) else "true or false"
+    if hint is int:
+        return None if isinstance(value, int) and not isinstance(value, bool) else "an integer"
+    if hint is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        return None if ok else "a number"
+    if hint is str:
+        return None if isinstance(value, str) else "a string"
+    return None  # a type this check does not know: the config class's own checks apply
+
+
+def check_kinds(cls: type, d: dict, where: str) -> None:
+    """A one-line error for the first value of ``d`` that ``cls``'s field cannot take (a sweep
+    file's or a record's values skip the CLI parser, which checks the same on the command line)."""
+    hints = get_type_hints(cls, include_extras=True)
+    for key, value in d.items():
+        want = expected_kind(hints[key], value) if key in hints else None
+        if want:
+            raise UserError(f"{where}: {key} = {value!r}: expected {want}")
+
+
 def _typed(cls: type, d: dict) -> dict:
     """JSON values as ``cls``'s fields want them: lists back to tuples."""
     hints = get_type_hints(cls)
@@ -284,6 +325,8 @@ def from_json(d: dict, where: str = "config") -> TrainConfig:
     run = {k: v for k, v in d.items() if k in RUN_FIELDS}
     if "dataset" not in run:
         raise UserError(f"{where}: no dataset")
+    check_kinds(RunOptions, run, where)
+    check_kinds(config_cls, {k: v for k, v in d.items() if k in own}, where)
     try:
         cfg = TrainConfig(
             algo,
