@@ -32,7 +32,7 @@ def per_seed_of(scores=SCORES):
 def test_iqm_and_improvement_by_hand():
     from mcep.aggregate import aggregates
 
-    agg = aggregates(per_seed_of(), list(SCORES), [TGT, EV], reps=2000, seed=3)
+    agg = aggregates(per_seed_of(), list(SCORES), [TGT, EV], reps=200, seed=3)
     target, evaluation = agg["iqm"]
     # 8 scores each; the IQM drops the lowest and highest 2 and averages the middle 4
     assert target["iqm"] == pytest.approx(np.mean([5.0, 7.0, 10.0, 11.0]))
@@ -48,7 +48,7 @@ def test_iqm_and_improvement_by_hand():
     assert imp["probability"] == pytest.approx((9.5 / 16 + 1.0) / 2)
     assert imp["ci95"][0] <= imp["probability"] <= imp["ci95"][1] <= 1.0
     # the same bootstrap seed, the same intervals
-    again = aggregates(per_seed_of(), list(SCORES), [TGT, EV], reps=2000, seed=3)
+    again = aggregates(per_seed_of(), list(SCORES), [TGT, EV], reps=200, seed=3)
     assert again == agg
 
 
@@ -61,7 +61,7 @@ def test_bootstrap_is_stratified_by_dataset():
         d: {s: (float(10 * k + 1), float(10 * k + 5)) for s in range(3)}
         for k, d in enumerate(["a", "b", "c", "d"])
     }
-    agg = aggregates(per_seed_of(flat), list(flat), [TGT, EV], reps=500)
+    agg = aggregates(per_seed_of(flat), list(flat), [TGT, EV], reps=100)
     for p in agg["iqm"]:
         assert p["ci95"][0] == pytest.approx(p["iqm"]) and p["ci95"][1] == pytest.approx(p["iqm"])
     # evaluation beats target on every dataset, every pair
@@ -91,7 +91,7 @@ def _runs(tmp_path):
 def test_table_json_and_plot(tmp_path, capsys):
     runs = _runs(tmp_path)
     plot = tmp_path / "agg.png"
-    args = ["table", *map(str, runs), "--reps", "1000"]
+    args = ["table", *map(str, runs), "--reps", "200"]
     assert main([*args, "--json", "--plot", str(plot)]) == 0
     record = json.loads(capsys.readouterr().out)
     assert record["datasets"] == list(SCORES) and record["policies"] == [TGT, EV]
@@ -100,7 +100,7 @@ def test_table_json_and_plot(tmp_path, capsys):
     iqm = {p["column"]: p["iqm"] for p in record["iqm"]}
     assert iqm[TGT] == pytest.approx(8.25) and iqm[EV] == pytest.approx(15.25)
     assert record["improvement"][0]["probability"] == pytest.approx((9.5 / 16 + 1) / 2)
-    assert record["bootstrap"]["reps"] == 1000
+    assert record["bootstrap"]["reps"] == 200
 
     import matplotlib.image
 

@@ -18,7 +18,8 @@ from mcep.algos.dql import DQLConfig, make_dql
 from mcep.algos.eql import EQLConfig, make_eql
 from mcep.algos.iql import IQLConfig, make_iql
 from mcep.algos.td3bc import TD3BCConfig, make_td3bc
-from mcep.mcep import with_mcep
+from mcep.mcep import AgentState, with_mcep
+from mcep.train import initial_states
 
 SPEC = Spec(obs_dim=3, act_dim=2)
 HIDDEN = (16, 16)
@@ -53,11 +54,22 @@ def test_every_base_with_an_mcep_variant_is_covered():
     assert set(BASES) == {n.removesuffix("-mcep") for n in entries() if n.endswith("-mcep")}
 
 
-def run(agent):
-    """(initial state, final state, per-step metrics) of STEPS updates of both seeds, vmapped,
-    on batches drawn as the training loop draws them (fold_in(seed key, step))."""
+KEYS = jnp.stack([jax.random.PRNGKey(s) for s in SEEDS])
+
+
+def without_evaluation_policies(state: AgentState) -> AgentState:
+    """The initial state of the base alone (``with_mcep(base)``, no strengths) from that of an
+    MCEP agent: ``init`` gives its base the same state either way (one compile instead of two,
+    which for DQL is most of this test's time)."""
+    empty = lambda tree: jax.tree.map(lambda x: x[:, :0], tree)  # noqa: E731 (seeds, k, ...)
+    return AgentState(state.base, empty(state.eval_actors), empty(state.eval_opt))
+
+
+def run(agent, initial):
+    """(final state, per-step metrics) of STEPS updates of both seeds from ``initial``,
+    vmapped, on batches drawn as the training loop draws them (fold_in(seed key, step))."""
     data = tuple(jnp.asarray(x) for x in synthetic_arrays(256, SPEC.obs_dim, SPEC.act_dim))
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in SEEDS])
+    keys = KEYS
 
     def one_seed(state, seed_key, step):
         k_sample, k_update = jax.random.split(jax.random.fold_in(seed_key, step))
@@ -70,16 +82,22 @@ def run(agent):
 
         return jax.lax.scan(body, states, jnp.arange(STEPS, dtype=jnp.int32))
 
-    initial = jax.jit(jax.vmap(agent.init, in_axes=(0, None)), static_argnums=1)(keys, SPEC)
-    final, metrics = jax.jit(scan)(initial)
-    return initial, final, metrics
+    return jax.jit(scan)(initial)
 
 
 @pytest.mark.parametrize("name", list(BASES))
 def test_evaluation_policies_leave_the_base_bitwise_unchanged(name):
     make_base, strengths = BASES[name]
-    _, plain, m_plain = run(with_mcep(make_base()))
-    start, mcep, m_mcep = run(with_mcep(make_base(), strengths))
+    agent = with_mcep(make_base(), strengths)
+    start = initial_states(agent, KEYS, SPEC)
+    mcep, m_mcep = run(agent, start)
+    plain_agent = with_mcep(make_base())
+    plain_start = without_evaluation_policies(start)
+    own = jax.eval_shape(lambda k: plain_agent.init(k, SPEC), KEYS[0])  # its own init
+    assert jax.tree.structure(plain_start) == jax.tree.structure(own)
+    shapes = [(x.shape[1:], x.dtype) for x in jax.tree.leaves(plain_start)]
+    assert shapes == [(x.shape, x.dtype) for x in jax.tree.leaves(own)]
+    plain, m_plain = run(plain_agent, plain_start)
 
     assert jax.tree.structure(plain.base) == jax.tree.structure(mcep.base)
     named = jax.tree_util.tree_flatten_with_path(plain.base)[0]

@@ -14,6 +14,7 @@ from mcep.algos.base import Batch, Spec
 from mcep.algos.td3bc import TD3BCConfig, make_td3bc
 from mcep.engine import make_chunk_fn
 from mcep.mcep import with_mcep
+from mcep.train import initial_states
 
 jax.config.update("jax_enable_x64", False)
 
@@ -125,7 +126,7 @@ def test_policy_delay_and_soft_updates(algo_state):
 def run_chunks(agent, n_chunks=3, length=100, seeds=(0, 1)):
     data = tuple(jnp.asarray(x) for x in synthetic_arrays(2000, SPEC.obs_dim, SPEC.act_dim))
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-    states = jax.vmap(agent.init, in_axes=(0, None))(keys, SPEC)
+    states = initial_states(agent, keys, SPEC)
     f = make_chunk_fn(agent, 64, length)
     losses = []
     for c in range(n_chunks):

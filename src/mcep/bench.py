@@ -69,13 +69,14 @@ def measure(agent, cfg: BenchConfig) -> dict:
 
     from mcep.algos.base import Spec
     from mcep.engine import make_chunk_fn
+    from mcep.train import initial_states
 
     spec = Spec(cfg.obs_dim, cfg.act_dim)
     data = tuple(
         jax.device_put(a) for a in synthetic_data(cfg.transitions, spec.obs_dim, spec.act_dim)
     )
     keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in range(cfg.seeds)])
-    states = jax.jit(jax.vmap(agent.init, in_axes=(0, None)), static_argnums=1)(keys, spec)
+    states = initial_states(agent, keys, spec)
     fn = make_chunk_fn(agent, cfg.batch_size, cfg.chunk)
     args = (states, keys, np.int32(0), np.int32(cfg.chunk), data)
     with fresh_compile_cache():

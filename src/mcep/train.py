@@ -33,6 +33,17 @@ from mcep.policy_eval import (
 from mcep.rundir import MetricsLog, load_run_config, write_record
 
 
+def initial_states(agent, keys, spec):
+    """Every seed's initial state, stacked on a leading axis, from one jitted single-seed init
+    (``keys``: one init key per seed): compiles much faster than a vmapped init, to the same
+    values (the orthogonal initialiser is unbatched either way, mcep.nets)."""
+    import jax
+
+    init = jax.jit(agent.init, static_argnums=1)
+    states = [init(k, spec) for k in keys]
+    return jax.tree.map(lambda *xs: jax.numpy.stack(xs), *states)
+
+
 def default_q_bound(cfg: TrainConfig, prepared) -> float:
     """10 x the largest |Q| the data allows, max|r| / (1 - discount) in training reward units
     (0, no bound, for algorithms without a discount: BC)."""
@@ -118,12 +129,7 @@ class Run:
         self.q_probe = None  # set by train(): make_q_probe_fn(agent)
 
     def initial_states(self):
-        import jax
-
-        # One jitted single-seed init, stacked: compiles much faster than a vmapped init.
-        init = jax.jit(self.agent.init, static_argnums=1)
-        states = [init(k, self.spec) for k in self.init_keys]
-        return jax.tree.map(lambda *xs: jax.numpy.stack(xs), *states)
+        return initial_states(self.agent, self.init_keys, self.spec)
 
     def device_data(self) -> tuple:
         """The training arrays, put on the device once. The host copies go (the dataset's and
