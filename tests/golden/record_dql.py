@@ -47,10 +47,13 @@ def inputs():
     from mcep.algos.base import Batch, Spec
 
     algo = agent()
-    state = algo.init(jax.random.PRNGKey(5), Spec(OBS_DIM, ACT_DIM))
+    # jitted: the same values as the eager init the file was recorded with (bitwise), in half
+    # the time
+    state = jax.jit(algo.init, static_argnums=1)(jax.random.PRNGKey(5), Spec(OBS_DIM, ACT_DIM))
     arrays = synthetic_arrays(BATCH, OBS_DIM, ACT_DIM, seed=7)
     batch = Batch(*(jnp.asarray(x) for x in arrays))
-    state, _ = jax.jit(algo.update)(state, batch, jax.random.PRNGKey(1), jnp.int32(1000))
+    # the program caught_update runs next (its gradients unused here)
+    state, _, _ = caught_update(algo, state, batch, jax.random.PRNGKey(1), step=1000)
     return algo, state, batch, jax.random.PRNGKey(2)
 
 
@@ -65,7 +68,7 @@ def caught_update(algo, state, batch, key, step: int = 1005):
     names = []
     original = base.gradient_step
 
-    def run(state, batch, key):
+    def run(state, batch, key, step):
         caught = []
 
         def catching(loss_fn, params, optimizer, opt_state, *args):
@@ -77,12 +80,14 @@ def caught_update(algo, state, batch, key, step: int = 1005):
 
         dql.gradient_step = catching
         try:
-            new, metrics = algo.update(state, batch, key, jnp.int32(step))
+            new, metrics = algo.update(state, batch, key, step)
         finally:
             dql.gradient_step = original
         return new, metrics, caught  # the caught values leave the trace as outputs
 
-    new, metrics, caught = jax.jit(run)(state, batch, key)
+    # ``step`` traced: the warm-up update of inputs() and the recorded one are one program
+    # (compiled once; the tests' persistent cache finds the second)
+    new, metrics, caught = jax.jit(run)(state, batch, key, jnp.int32(step))
     return new, metrics, [(n, loss, g) for n, (loss, g) in zip(names, caught, strict=True)]
 
 
