@@ -18,10 +18,12 @@ demo: $(VENV)/.installed
 
 # Two test processes (pytest-xdist): CI's two cores; TEST_WORKERS=0 runs them in this one.
 TEST_WORKERS ?= 2
+# How many of the slowest tests pytest lists (0: every test, to see where the time goes).
+DURATIONS ?= 25
 
 test: $(VENV)/.installed
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --durations=25
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --durations=$(DURATIONS)
 
 lint: $(VENV)/.installed
 	$(BIN)/ruff check src tests benchmarks
