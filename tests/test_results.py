@@ -576,10 +576,10 @@ def test_a_cell_whose_seeds_read_different_dataset_copies_is_marked(tmp_path):
         (job / "run.json").write_text(json.dumps({"dataset": {"episodes": 9, "return_mean": 1.0}}))
     write_all(root)
     table = (root / "table1.md").read_text()
-    hop = next(ln for ln in table.splitlines() if ln.startswith("| hopper-medium-replay-v5 |"))
-    assert "| 11.0 +- 0.6 (3) * | 21.0 +- 0.6 (3) * |" in hop
+    hop = next(ln for ln in table.splitlines() if ln.startswith("| hopper-medium-replay-v5 "))
+    assert hop.startswith("| hopper-medium-replay-v5 (2 copies) | 11.0 +- 0.6 (3) * | 21.0 +- ")
     walker = next(ln for ln in table.splitlines() if ln.startswith("| walker2d-medium-replay"))
-    assert "| 5.0 +- 0.0 (2) | 6.0 +- 0.0 (2) |" in walker
+    assert walker.startswith("| walker2d-medium-replay-v5 | 5.0 +- 0.0 (2) | 6.0 +- 0.0 (2) |")
     assert "*: the cell's seeds read different copies of the dataset" in table
     claims = (root / "claims.md").read_text()
     assert "- hopper-medium-replay-v5 * (TD3BC-MCEP, last score" in claims
@@ -587,4 +587,18 @@ def test_a_cell_whose_seeds_read_different_dataset_copies_is_marked(tmp_path):
     (root / "td3bc-mcep" / "dataset=hopper-medium-replay-v5__seeds=2").rename(tmp_path / "gone")
     write_all(root)
     table = (root / "table1.md").read_text()
-    assert "*: the cell's seeds" not in table and "(2) *" not in table
+    assert "*: the cell's seeds" not in table and "(2) *" not in table and "copies)" not in table
+    # a plain TD3BC job on another copy: its cell is one copy, but its row reads two
+    rows = [{"step": 20, "seed": 0, "critic_loss": 1.0, "q_mean": 5.0}]
+    job = _write_job(
+        root / "td3bc" / "dataset=walker2d-medium-replay-v5__alpha_target=10__seeds=0",
+        {"dataset": "data/walker2d-medium-replay-v5.hdf5", "alpha_target": 10.0},
+        [*rows, _row(20, 0, "target", 10.0, 50.0, 0.0)],
+    )
+    (job / "run.json").write_text(json.dumps({"dataset": {"episodes": 8, "return_mean": 1.0}}))
+    write_all(root)
+    strengths = (root / "strengths.md").read_text()
+    walker = next(ln for ln in strengths.splitlines() if ln.startswith("| walker2d-medium-r"))
+    assert walker.startswith("| walker2d-medium-replay-v5 (2 copies) | 5.0 +- 0.0 (2) |")
+    assert "| 50.0 (1) Q bounded |" in walker and "*" not in walker
+    assert "*(N copies)* after a dataset" in strengths

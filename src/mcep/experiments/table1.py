@@ -182,7 +182,9 @@ def scores(
 MIXED = "*"  # after a cell whose seeds read different copies of its dataset
 MIXED_NOTE = (
     f"{MIXED}: the cell's seeds read different copies of the dataset (see Dataset copies): "
-    "its mean and standard error pool two samples of the recipe, not seeds on one dataset."
+    "its mean and standard error pool two samples of the recipe, not seeds on one dataset. "
+    "*(N copies)* after a dataset: its row's cells together read N copies, so a difference "
+    "between two of its cells may be one between copies."
 )
 
 
@@ -192,8 +194,20 @@ def mixed_copies(rows: list[dict], role: str, strength: float) -> bool:
 
 
 def any_mixed(fams: dict) -> bool:
-    """Whether any family's jobs on one dataset (and alpha) read more than one of its copies."""
-    return any(len({r.get(COPY) for r in rows}) > 1 for f in fams.values() for rows in f.values())
+    """Whether the jobs on one dataset (any family, any alpha) read more than one of its
+    copies."""
+    copies = defaultdict(set)
+    for fam in fams.values():
+        for key, rows in fam.items():
+            copies[key[0] if isinstance(key, tuple) else key] |= {r.get(COPY) for r in rows}
+    return any(len(c) > 1 for c in copies.values())
+
+
+def row_label(dataset: str, *row_sets: list[dict]) -> str:
+    """A table row's dataset name, with how many copies of the dataset its cells read when
+    more than one (columns from different jobs: a difference between them mixes copies)."""
+    copies = {r.get(COPY) for rows in row_sets for r in rows if "policy" in r}
+    return f"{dataset} ({len(copies)} copies)" if len(copies) > 1 else dataset
 
 
 def score_cell(rows: list[dict], role: str, strength: float, which: str = "last") -> str:
@@ -220,7 +234,7 @@ def table1(fams: dict, which: str) -> str:
     header = ["dataset", *TABLE1]
     rows, means = [], defaultdict(list)
     for d in DATASETS:
-        row = [d]
+        row = [row_label(d, *(fams[fam].get(d, []) for fam, _, _ in TABLE1.values()))]
         for col, (fam, role, s) in TABLE1.items():
             vals = scores(fams[fam].get(d, []), role, s, which)
             row.append(score_cell(fams[fam].get(d, []), role, s, which))
@@ -241,7 +255,8 @@ def strength_table(fams: dict) -> str:
     rows = []
     for d in DATASETS:
         rows_d = fams["td3bc-mcep"].get(d, [])
-        row = [d, score_cell(rows_d, "target", 2.5)]
+        plains = [fams["td3bc"].get((d, a), []) for a in STABLE_Q_ALPHAS]
+        row = [row_label(d, rows_d, *plains), score_cell(rows_d, "target", 2.5)]
         row += [score_cell(rows_d, "evaluation", a) for a in TD3BC_EVAL]
         for a in STABLE_Q_ALPHAS:
             plain = fams["td3bc"].get((d, a), [])
@@ -268,7 +283,7 @@ def ablation_table(fams: dict) -> str:
     rows = []
     for d in DATASETS:
         t, a = fams["td3bc-mcep"].get(d, []), fams["awac-mcep"].get(d, [])
-        row = [d, *(score_cell(t, "evaluation", s) for s in (1.0, 2.5, 10.0))]
+        row = [row_label(d, t, a), *(score_cell(t, "evaluation", s) for s in (1.0, 2.5, 10.0))]
         row += [score_cell(a, "evaluation", s) for s in AWAC_EVAL]
         rows.append(row)
     return markdown_table(header, rows)
