@@ -166,7 +166,7 @@ def test_logger_settings(tmp_path):
     args = flags_of(cfg)
     assert args[args.index("--logger") :][:4] == ["--logger", "tensorboard", "--logger", "wandb"]
     assert parse_train("td3bc", args[1:]).run == cfg.run
-    with pytest.raises(UserError, match="expected tensorboard or wandb"):
+    with pytest.raises(UserError, match="logger = \\['csv'\\]: expected a list of one of 'tensorb"):
         from_json({**record, "logger": ["csv"]})
     with pytest.raises(UserError, match="each logger once"):
         from_json({**record, "logger": ["wandb", "wandb"]})
