@@ -69,7 +69,6 @@ def run(agent, initial):
     """(final state, per-step metrics) of STEPS updates of both seeds from ``initial``,
     vmapped, on batches drawn as the training loop draws them (fold_in(seed key, step))."""
     data = tuple(jnp.asarray(x) for x in synthetic_arrays(256, SPEC.obs_dim, SPEC.act_dim))
-    keys = KEYS
 
     def one_seed(state, seed_key, step):
         k_sample, k_update = jax.random.split(jax.random.fold_in(seed_key, step))
@@ -78,7 +77,7 @@ def run(agent, initial):
 
     def scan(states):
         def body(states, step):
-            return jax.vmap(one_seed, in_axes=(0, 0, None))(states, keys, step)
+            return jax.vmap(one_seed, in_axes=(0, 0, None))(states, KEYS, step)
 
         return jax.lax.scan(body, states, jnp.arange(STEPS, dtype=jnp.int32))
 

@@ -210,10 +210,14 @@ def row_label(dataset: str, *row_sets: list[dict]) -> str:
     return f"{dataset} ({len(copies)} copies)" if len(copies) > 1 else dataset
 
 
+def mark(rows: list[dict], role: str, strength: float) -> str:
+    """What follows a cell of one policy: " *" when its seeds read different dataset copies."""
+    return f" {MIXED}" if mixed_copies(rows, role, strength) else ""
+
+
 def score_cell(rows: list[dict], role: str, strength: float, which: str = "last") -> str:
-    """:func:`cell` of :func:`scores`, marked when its seeds read different dataset copies."""
-    text = cell(scores(rows, role, strength, which))
-    return f"{text} {MIXED}" if mixed_copies(rows, role, strength) else text
+    """:func:`cell` of :func:`scores`, with its :func:`mark`."""
+    return cell(scores(rows, role, strength, which)) + mark(rows, role, strength)
 
 
 def final_step(rows: list[dict]) -> int | None:
@@ -236,8 +240,9 @@ def table1(fams: dict, which: str) -> str:
     for d in DATASETS:
         row = [row_label(d, *(fams[fam].get(d, []) for fam, _, _ in TABLE1.values()))]
         for col, (fam, role, s) in TABLE1.items():
-            vals = scores(fams[fam].get(d, []), role, s, which)
-            row.append(score_cell(fams[fam].get(d, []), role, s, which))
+            rows_f = fams[fam].get(d, [])
+            vals = scores(rows_f, role, s, which)
+            row.append(cell(vals) + mark(rows_f, role, s))
             if vals:
                 means[col].append(float(np.mean(vals)))
         rows.append(row)
@@ -617,10 +622,9 @@ def claims(fams: dict, inference: list[dict]) -> str:
             interior = best[0] not in (TD3BC_EVAL[0], TD3BC_EVAL[-1])
             verdict = "supported (an interior alpha is best)" if interior else "not supported"
             listed = ", ".join(f"{a:g}: {v:.1f}" for a, v in pts)
-            mixed = f" {MIXED}" if mixed_copies(rows, "evaluation", TD3BC_EVAL[0]) else ""
             lines.append(
-                f"- {d}{mixed} (TD3BC-MCEP, last score by alpha^e: {listed}): best {best[0]:g}, "
-                f"{verdict}"
+                f"- {d}{mark(rows, 'evaluation', TD3BC_EVAL[0])} (TD3BC-MCEP, last score by "
+                f"alpha^e: {listed}): best {best[0]:g}, {verdict}"
             )
             interiors.append(interior)
     if not found:
