@@ -23,7 +23,10 @@ mcep sweep "$SWEEP" --commands > "$cmds" || exit 1
 while read -r cmd; do
   out=$(sed 's/.*--out \([^ ]*\).*/\1/' <<<"$cmd"); job=$(basename "$out")
   [ -f "$RES/$job/metrics.jsonl" ] && continue          # committed
-  [ -e "$out/.claim" ] && continue                       # another process writes it
+  if [ -e "$out/.claim" ]; then                          # another process writes it, unless
+    pid=$(sed -n 's/.*"pid": *\([0-9]*\).*/\1/p' "$out/.claim")   # its process is gone (the
+    kill -0 "${pid:-0}" 2>/dev/null && continue          # session ended): train takes it over
+  fi
   ds=$(sed 's/.*--dataset \([^ ]*\).*/\1/' <<<"$cmd")
   mkdir -p "$(dirname "$ds")"
   (
