@@ -53,9 +53,12 @@ def test_only_the_dead_attempts_claim_is_taken_over():
     assert not is_stale_claim(None, dead)
 
 
-def test_two_one_core_processes_get_different_cores():
+def test_two_one_core_processes_get_different_cores(tmp_path):
     if len(os.sched_getaffinity(0)) < 2:
         pytest.skip("needs two cores")
+    # Their own lock folder: a Ray task or one-core bench of a test beside this one (another
+    # test worker) holds cores in the shared one.
+    env = {**env_with_this_tree(), "TMPDIR": str(tmp_path)}
     code = (
         "import json, os, sys, time; from mcep.cores import limit_cores; "
         "print(json.dumps(limit_cores(1)), os.environ['XLA_FLAGS'], flush=True); time.sleep(3)"
@@ -65,7 +68,7 @@ def test_two_one_core_processes_get_different_cores():
             [sys.executable, "-c", code],
             stdout=subprocess.PIPE,
             text=True,
-            env=env_with_this_tree(),
+            env=env,
         )
         for _ in range(2)
     ]
