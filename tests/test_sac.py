@@ -160,9 +160,10 @@ def test_resume_after_sigkill_is_exact(tmp_path):
 
 
 @pytest.mark.slow
+# Killed and resumed only in the ring case: its resume restores the wrapped buffer too, and
+# test_resume_after_stop_is_exact / test_resume_after_sigkill_is_exact cover a plain buffer.
 @pytest.mark.parametrize(
-    "case, interrupted",
-    [("hopper", False), ("hopper", True), ("hopper-ring", False), ("hopper-ring", True)],
+    "case, interrupted", [("hopper", False), ("hopper-ring", False), ("hopper-ring", True)]
 )
 def test_collection_equals_recorded(tmp_path, case, interrupted):
     # the online loop leaves the very bytes that the loop before the collection-speed work
