@@ -78,13 +78,14 @@ def test_two_one_core_processes_get_different_cores(tmp_path):
     assert all(line[1] == "--xla_cpu_multi_thread_eigen=false" for line in lines)
 
 
-def test_bench_threads():
+def test_bench_threads(tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "mcep.cli", "bench", "--threads", "1", "--steps", "20"]
         + ["--chunk", "10", "--transitions", "1000", "--json"],
         capture_output=True,
         text=True,
-        env={**env_with_this_tree(), "MCEP_NO_COMPILE_CACHE": "1"},
+        # its own core-lock folder (see test_two_one_core_processes_get_different_cores)
+        env={**env_with_this_tree(), "MCEP_NO_COMPILE_CACHE": "1", "TMPDIR": str(tmp_path)},
         timeout=300,
     )
     assert out.returncode == 0, out.stderr
