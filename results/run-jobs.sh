@@ -20,13 +20,14 @@ cmds=$(mktemp); wrap=$(mktemp)
 printf '#!/bin/bash\nPYTHONPATH=%q exec %q "$@"\n' "$CODE/src" "$BIN/mcep" > "$wrap"
 chmod +x "$wrap"   # the finish scripts' mcep: the jobs' code
 mcep sweep "$SWEEP" --commands > "$cmds" || exit 1
+ALIVE='import sys; from mcep.rundir import claim_owner, owner_alive
+o = claim_owner(sys.argv[1]); sys.exit(0 if o is not None and owner_alive(o) else 1)'
 while read -r cmd; do
   out=$(sed 's/.*--out \([^ ]*\).*/\1/' <<<"$cmd"); job=$(basename "$out")
   [ -f "$RES/$job/metrics.jsonl" ] && continue          # committed
-  if [ -e "$out/.claim" ]; then                          # another process writes it, unless
-    pid=$(sed -n 's/.*"pid": *\([0-9]*\).*/\1/p' "$out/.claim")   # its process is gone (the
-    kill -0 "${pid:-0}" 2>/dev/null && continue          # session ended): train takes it over
-  fi
+  # another process writes it; a claim whose process is gone (the session ended) is not that:
+  # train takes it over (mcep.rundir.owner_alive: same host, no such pid)
+  [ -e "$out/.claim" ] && PYTHONPATH=$CODE/src "$BIN/python" -c "$ALIVE" "$out" && continue
   ds=$(sed 's/.*--dataset \([^ ]*\).*/\1/' <<<"$cmd")
   mkdir -p "$(dirname "$ds")"
   (
