@@ -305,6 +305,7 @@ def test_dql_mcep_trains_and_evaluates(hopper_random, tmp_path, capsys):
         # EMA from step 10 every 5 so that it moves within the run.
         hidden=list(HIDDEN),
         t_dim=T_DIM,
+        timesteps=2,  # the chain is unrolled: compile time grows with its length
         ema_start=10,
         eval_candidates=5,
     )
