@@ -51,7 +51,7 @@ def test_runs_only_the_jobs_not_committed(hopper_random, tmp_path):
     assert "start seeds=3" in r.stdout and "taking over the claim" in r.stderr
     assert json.loads((tmp_path / "runs/tiny/seeds=3/config.json").read_text())["seeds"] == [3]
     lines = (tmp_path / "finished").read_text().splitlines()  # once after each job run
-    assert len(lines) == 2 and lines[0] == lines[1]
-    (line,) = set(lines)
+    assert len(lines) == 2
+    (line,) = set(lines)  # the same wrapper both times
     wrapper = Path(line.split()[0])
     assert not wrapper.exists()  # removed at the end
