@@ -395,6 +395,17 @@ def test_progress_counts_committed_jobs_and_their_follow_ups(tmp_path):
     assert "seeds=0`" not in waiting and "seeds=2`" not in waiting
 
 
+def test_gain_verdict_needs_the_interval_inside_the_small_band():
+    from mcep.experiments.table1 import gain_verdict
+
+    assert gain_verdict(1.4, 0.1, 3) == "adds little"  # 1.2 .. 1.6
+    assert gain_verdict(-3.6, 15.3, 3) == "within noise"  # small mean, spread too wide to say
+    assert gain_verdict(4.7, 0.3, 3) == "helps"  # 4.1 .. 5.3: beyond 5 points, above 0
+    assert gain_verdict(-6.0, 0.5, 3) == "hurts"
+    assert gain_verdict(2.0, 0.0, 1) == "adds little on one seed, no error bar"
+    assert gain_verdict(-8.0, 0.0, 1) == "hurts on one seed, no error bar"
+
+
 def test_selection_claim_keeps_families_apart_and_pairs_seeds(tmp_path):
     from mcep.experiments.table1 import inference_table, load_inference, selection_claim
 
@@ -444,7 +455,8 @@ def test_selection_claim_keeps_families_apart_and_pairs_seeds(tmp_path):
     )
     assert any("awac-mcep hopper-medium-v5" in x and "does as well or better" in x for x in lines)
     assert lines[-1].startswith(
-        "- verdict: selection adds little (under 5 points either way) in 1 of 2 cases"
+        "- verdict: selection adds little (mean +- 2 standard errors within 5 points either way) "
+        "in 1 of 2 cases"
     )
     assert "in 1 of 2 dataset(s)" in lines[-1]
     # "evaluation 1" of the two families stays in two rows (1.0 and 99.0, not their mix)

@@ -311,7 +311,7 @@ def load_inference(root: Path) -> list[dict]:
 
 
 METHODS = ("none", "argmax", "softmax")
-SELECTION_SMALL = 5.0  # normalised points: a selection that moves a score less "adds little"
+SELECTION_SMALL = 5.0  # normalised points: a gain whose mean +- 2 SE stays inside "adds little"
 
 
 def inference_groups(records: list[dict]) -> dict[tuple, dict[int, float]]:
@@ -351,10 +351,14 @@ def paired_gain(
 
 
 def gain_verdict(m: float, se: float, n: int) -> str:
-    if abs(m) < SELECTION_SMALL:
-        return "adds little"
+    """What a selection's paired gain m +- se over n seeds shows: "adds little" only when the
+    whole of m +- 2 se lies within +-SELECTION_SMALL points (a small mean with a wide spread
+    shows nothing); "helps" / "hurts" when that interval excludes 0; else "within noise"."""
     if n < 2:
-        return ("helps" if m > 0 else "hurts") + " on one seed, no error bar"
+        what = "adds little" if abs(m) < SELECTION_SMALL else ("helps" if m > 0 else "hurts")
+        return what + " on one seed, no error bar"
+    if abs(m) + 2 * se < SELECTION_SMALL:
+        return "adds little"
     if m - 2 * se > 0:
         return "helps"
     return "hurts" if m + 2 * se < 0 else "within noise"
@@ -406,7 +410,8 @@ def selection_claim(inference: list[dict]) -> list[str]:
                 )
     if cases:
         lines.append(
-            f"- verdict: selection adds little (under {SELECTION_SMALL:g} points either way) in "
+            f"- verdict: selection adds little (mean +- 2 standard errors within "
+            f"{SELECTION_SMALL:g} points either way) in "
             f"{small} of {cases} cases; MCEP gains more over the target than selection on the "
             f"target in {mcep_more} of {compared} dataset(s). Every evaluation strength: "
             "inference.md."
