@@ -311,7 +311,8 @@ def load_inference(root: Path) -> list[dict]:
 
 
 METHODS = ("none", "argmax", "softmax")
-SELECTION_SMALL = 5.0  # normalised points: a gain whose mean +- 2 SE stays inside "adds little"
+# Normalised points: a selection gain whose mean +- 2 SE stays within +-this "adds little".
+SELECTION_SMALL = 5.0
 
 
 def inference_groups(records: list[dict]) -> dict[tuple, dict[int, float]]:
@@ -410,11 +411,10 @@ def selection_claim(inference: list[dict]) -> list[str]:
                 )
     if cases:
         lines.append(
-            f"- verdict: selection adds little (mean +- 2 standard errors within "
-            f"{SELECTION_SMALL:g} points either way) in "
-            f"{small} of {cases} cases; MCEP gains more over the target than selection on the "
-            f"target in {mcep_more} of {compared} dataset(s). Every evaluation strength: "
-            "inference.md."
+            "- verdict: selection adds little (mean +- 2 standard errors within "
+            f"{SELECTION_SMALL:g} points either way) in {small} of {cases} cases; MCEP gains "
+            "more over the target than selection on the target in "
+            f"{mcep_more} of {compared} dataset(s). Every evaluation strength: inference.md."
         )
     return lines
 
