@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -134,6 +135,57 @@ def test_awac_and_stable_q_jobs_fill_their_columns_and_a_diverged_job_is_over(
     assert "- plain TD3BC alpha 100 on hopper-medium-replay-v5: Q diverged (seed 0)" in claims
     assert "5-10 episodes per evaluation;" in claims  # the rows' own counts, not a typed one
     assert (out / "stable-q.png").stat().st_size > 0
+
+
+def test_stable_q_counts_a_mean_q_past_what_the_data_allows_as_unstable(tmp_path):
+    """Claim (iii): a seed the guard let run is still unstable when its critic's mean Q went
+    past max|r| / (1 - discount), a tenth of the guard's default bound the config records
+    (1000 here: 100 allowed); only target alphas milder than 2.5 count for the verdict."""
+    out = tmp_path / "results" / "table1-v5"
+    ds = "data/walker2d-medium-replay-v5.hdf5"
+    peaks = {(2.5, 0): 150.0, (10.0, 0): 99.0, (10.0, 1): 250.0, (30.0, 0): 60.0}
+    for (alpha, seed), peak in peaks.items():
+        train = [
+            {"step": s, "seed": seed, "q_mean": q} for s, q in ((10, 1.0), (20, peak), (30, 5.0))
+        ]
+        evals = [{**_row(30, seed, "target", alpha, 40.0, 0.0), "episodes": 10}]
+        config = {"algo": "td3bc", "dataset": ds, "alpha_target": alpha, "q_bound": 1000.0}
+        _write_job(out / "td3bc" / f"a{alpha:g}s{seed}", config, train + evals)
+    assert main(["results", "--root", str(tmp_path / "results")]) == 0
+    claims = (out / "claims.md").read_text().splitlines()
+    assert "- plain TD3BC alpha 10 on walker2d-medium-replay-v5: Q overestimated (seed 1: mean Q " \
+        "peaked at 250.0, 2.5x the 100.0 its data allows)" in claims  # fmt: skip
+    assert "- plain TD3BC alpha 30 on walker2d-medium-replay-v5: Q bounded" in claims
+    # alpha 2.5 overshoots too, but it is the protocol's own target alpha, not a milder one
+    assert "- plain TD3BC alpha 2.5 on walker2d-medium-replay-v5: Q overestimated (seed 0: " \
+        "mean Q peaked at 150.0, 1.5x the 100.0 its data allows)" in claims  # fmt: skip
+    assert (
+        "- verdict: supported on 1 of 3 seeds at target alphas milder than 2.5 "
+        "(walker2d-medium-replay-v5 alpha 10 seed 1); on the others Q stayed within what the "
+        "data allows" in claims
+    )
+    strengths = (out / "strengths.md").read_text()
+    assert "| 40.0 +- 0.0 (2) Q overestimated (seed 1) | 40.0 (1) Q bounded | - |" in strengths
+
+
+def test_the_sweeps_leave_the_divergence_guard_at_its_default():
+    """data_q_max reads a tenth of the recorded q_bound as max|r| / (1 - discount): true only
+    for the default bound, so no committed sweep may set one."""
+    import tomllib
+
+    def keys(node):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                yield k
+                yield from keys(v)
+        elif isinstance(node, list):
+            for v in node:
+                yield from keys(v)
+
+    sweeps = sorted((Path(__file__).resolve().parents[1] / "configs" / "sweeps").glob("*.toml"))
+    assert len(sweeps) >= 3
+    for path in sweeps:
+        assert "q_bound" not in set(keys(tomllib.loads(path.read_text()))), path
 
 
 def test_bench_tables_are_the_benchmarks_own_medians_and_ratios(tmp_path):

@@ -19,6 +19,10 @@ import tyro
 
 from mcep.errors import UserError
 
+Q_BOUND_FACTOR = 10.0
+"""The default divergence guard (``q_bound``) trips at this many times the largest |Q| the data
+allows, max|r| / (1 - discount) (mcep.train.default_q_bound)."""
+
 
 @dataclass
 class RunOptions:

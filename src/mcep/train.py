@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from mcep.config import TrainConfig
+from mcep.config import Q_BOUND_FACTOR, TrainConfig
 from mcep.cores import cpu_kind, use_xla_threads, xla_threads
 from mcep.engine import make_chunk_fn, prepare_data, schedule
 from mcep.errors import UserError
@@ -45,13 +45,13 @@ def initial_states(agent, keys, spec):
 
 
 def default_q_bound(cfg: TrainConfig, prepared) -> float:
-    """10 x the largest |Q| the data allows, max|r| / (1 - discount) in training reward units
-    (0, no bound, for algorithms without a discount: BC)."""
+    """Q_BOUND_FACTOR x the largest |Q| the data allows, max|r| / (1 - discount) in training
+    reward units (0, no bound, for algorithms without a discount: BC)."""
     discount = getattr(cfg.params, "discount", None)
     if discount is None or not 0 <= discount < 1:
         return 0.0
     r_max = float(np.abs(prepared.arrays[2]).max()) if prepared.arrays[2].size else 0.0
-    return 10.0 * max(r_max, 1e-3) / (1.0 - discount)
+    return Q_BOUND_FACTOR * max(r_max, 1e-3) / (1.0 - discount)
 
 
 class Run:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mcep.config import Q_BOUND_FACTOR
 from mcep.envs.scores import DATASET_SOURCE
 from mcep.report import (
     diverged_seeds,
@@ -68,12 +69,24 @@ def load_family(root: Path, family: str) -> dict[str, list[dict]]:
         key = dataset_label(config)
         if family == "td3bc":
             key = (key, float(config["alpha_target"]))
-        copy = dataset_copy(job.parent / "run.json")
-        found[key] += [{**r, COPY: copy} for r in read_metrics(job.parent / "metrics.jsonl")]
+        copy, q_max = dataset_copy(job.parent / "run.json"), data_q_max(config)
+        rows = read_metrics(job.parent / "metrics.jsonl")
+        found[key] += [{**r, COPY: copy, Q_MAX: q_max} for r in rows]
     return dict(found)
 
 
 COPY = "dataset_copy"  # the key load_family adds to each row: which copy of its dataset it read
+Q_MAX = "data_q_max"  # and this one: the largest |Q| its job's data allows (data_q_max)
+
+
+def data_q_max(config: dict) -> float | None:
+    """The largest |Q| a job's data allows, max|r| / (1 - discount) in its training reward units:
+    no discounted return of rewards bounded by max|r| exceeds it, so a critic whose mean Q on
+    data batches goes past it overestimates. A job's config records the divergence guard's
+    resolved bound, Q_BOUND_FACTOR times this by default (mcep.train.default_q_bound); the
+    sweeps leave ``--q-bound`` at its default (tests/test_results.py checks). None: no guard."""
+    bound = config.get("q_bound")
+    return bound / Q_BOUND_FACTOR if bound else None
 
 
 def dataset_copy(run_json: Path) -> tuple | None:
@@ -271,14 +284,76 @@ def strength_table(fams: dict) -> str:
     return markdown_table(header, rows)
 
 
-def stable_q(rows: list[dict]) -> str | None:
-    """ "Q bounded" if no seed of a plain run was caught by the divergence guard, else which."""
+def q_overshoots(rows: list[dict]) -> dict[int, tuple[float, float]]:
+    """Seed -> (peak |mean Q|, the data's bound) for each seed the divergence guard let run
+    whose critic's mean Q on its batches (the training rows) ever went past the largest |Q| its
+    data allows (:func:`data_q_max`)."""
+    gone = diverged_seeds(rows)
+    peaks: dict[int, tuple[float, float]] = {}
+    for r in rows:
+        q, bound = r.get("q_mean"), r.get(Q_MAX)
+        if "policy" in r or r["seed"] in gone or q is None or not bound or not np.isfinite(q):
+            continue
+        peak = max(abs(q), peaks.get(r["seed"], (0.0, 0.0))[0])
+        peaks[r["seed"]] = (peak, bound)
+    return {s: (p, b) for s, (p, b) in sorted(peaks.items()) if p > b}
+
+
+def seeds_phrase(seeds) -> str:
+    return "seed " + ", ".join(str(s) for s in sorted(seeds))
+
+
+def stable_q(rows: list[dict], detail: bool = False) -> str | None:
+    """ "Q bounded" if no seed of a plain run was caught by the divergence guard and none's mean
+    Q went past what its data allows (:func:`q_overshoots`), else which seeds did which;
+    ``detail``: with each overshooting seed's peak."""
     if not rows:
         return None
-    gone = diverged_seeds(rows)
-    if not gone:
-        return "Q bounded"
-    return "Q diverged (seed " + ", ".join(str(s) for s in sorted(gone)) + ")"
+    gone, over = diverged_seeds(rows), q_overshoots(rows)
+    found = []
+    if gone:
+        found.append(f"Q diverged ({seeds_phrase(gone)})")
+    if over and detail:
+        found += [
+            f"Q overestimated (seed {s}: mean Q peaked at {p:.1f}, {p / b:.1f}x the {b:.1f} "
+            "its data allows)"
+            for s, (p, b) in over.items()
+        ]
+    elif over:
+        found.append(f"Q overestimated ({seeds_phrase(over)})")
+    return "; ".join(found) or "Q bounded"
+
+
+def stable_q_claim(plain: dict) -> list[str]:
+    """Claim (iii) from protocol 4's runs (``plain``: (dataset, alpha) -> rows): a seed is
+    unstable when the guard stopped it or its mean Q went past what its data allows; the claim
+    is about target constraints milder than protocol 1's alpha 2.5, so only those count."""
+    runs = [(d, a, plain[d, a]) for d in DATASETS for a in STABLE_Q_ALPHAS if plain.get((d, a))]
+    if not runs:
+        return ["Not run yet (plain TD3BC at alpha 2.5 / 10 / 30 / 100, protocol 4)."]
+    lines = [
+        f"- plain TD3BC alpha {a:g} on {d}: {stable_q(rows, detail=True)}" for d, a, rows in runs
+    ]
+    base = TABLE1["TD3BC"][2]
+    milder = [(d, a, rows) for d, a, rows in runs if a > base]
+    n = sum(len({r["seed"] for r in rows}) for _, _, rows in milder)
+    bad = [(d, a, set(diverged_seeds(rows)) | set(q_overshoots(rows))) for d, a, rows in milder]
+    bad = [(d, a, seeds) for d, a, seeds in bad if seeds]
+    k = sum(len(seeds) for _, _, seeds in bad)
+    where = "; ".join(f"{d} alpha {a:g} {seeds_phrase(seeds)}" for d, a, seeds in bad)
+    if not k:
+        verdict = (
+            f"not supported (on all {n} seeds at target alphas milder than {base:g}, Q stayed "
+            "within what the data allows)"
+        )
+    elif k == n:
+        verdict = f"supported (Q unstable on every one of the {n} seeds milder than {base:g})"
+    else:
+        verdict = (
+            f"supported on {k} of {n} seeds at target alphas milder than {base:g} ({where}); "
+            "on the others Q stayed within what the data allows"
+        )
+    return [*lines, f"- verdict: {verdict}"]
 
 
 def ablation_table(fams: dict) -> str:
@@ -458,7 +533,7 @@ def plot_strengths(fams: dict, path: Path) -> None:
             plain = fams["td3bc"].get((d, a), [])
             if plain:
                 v = scores(plain, "target", a)
-                ok = not diverged_seeds(plain)
+                ok = stable_q(plain) == "Q bounded"
                 mark = {"marker": "s", "color": "tab:green" if ok else "tab:red"}
                 if v:
                     ax.plot([a], [np.mean(v)], ls="none", **mark)
@@ -476,7 +551,8 @@ def plot_strengths(fams: dict, path: Path) -> None:
         ax.set_ylabel("normalised score (last)")
     fig.supxlabel(
         "circles: TD3BC-MCEP's evaluation policy at alpha^e; squares: plain TD3BC at alpha "
-        "(green: Q bounded on every seed, red: a seed diverged; x: every seed diverged)",
+        "(green: Q bounded on every seed, red: a seed diverged or overestimated; x: every seed "
+        "diverged)",
         fontsize=9,
     )
     fig.savefig(path, dpi=100, metadata={"Software": None})
@@ -486,7 +562,7 @@ def plot_strengths(fams: dict, path: Path) -> None:
 def plot_stable_q(fams: dict, path: Path) -> None:
     """Protocol 4's runs over training: each seed's score and the critic's mean Q on its
     batches (the value the divergence guard watches), one colour per target alpha; a cross
-    where the guard stopped a seed."""
+    where the guard stopped a seed; a dotted line at the largest |Q| the data allows."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -497,6 +573,7 @@ def plot_stable_q(fams: dict, path: Path) -> None:
         zip(STABLE_Q_ALPHAS, ("tab:blue", "tab:green", "tab:orange", "tab:red"), strict=True)
     )
     for j, d in enumerate(STABLE_Q_DATASETS):
+        bounds = set()
         for a in STABLE_Q_ALPHAS:
             rows = fams["td3bc"].get((d, a), [])
             gone = diverged_seeds(rows)
@@ -514,12 +591,18 @@ def plot_stable_q(fams: dict, path: Path) -> None:
                 if seed in gone and train:
                     axes[1, j].plot([gone[seed]["step"]], [train[-1]["q_mean"]], marker="x",
                                     color=colours[a], ls="none")  # fmt: skip
+                bounds.update(r[Q_MAX] for r in train if r.get(Q_MAX))
+        for k, b in enumerate(sorted(bounds)):  # one per copy of the dataset the runs read
+            label = "largest |Q| the data allows" if k == 0 else None
+            axes[1, j].axhline(b, color="grey", ls=":", lw=1, label=label)
         axes[0, j].set_title(f"plain TD3BC, {d}", fontsize=10)
         axes[1, j].set_xlabel("updates")
         for ax in axes[:, j]:
             ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("normalised score")
-    axes[1, 0].set_ylabel("critic mean Q on its batches (x: diverged)")
+    axes[1, 0].set_ylabel(
+        "critic mean Q on its batches\n(x: diverged; dotted: the largest |Q| the data allows)"
+    )
     first_legend(axes.ravel(), fontsize=8)
     mark_empty(axes.ravel())
     fig.tight_layout()
@@ -642,20 +725,7 @@ def claims(fams: dict, inference: list[dict]) -> str:
     # (iii) a mild target constraint destabilises Q
     lines.append("")
     lines.append("## (iii) A mild target constraint destabilises Q on some datasets")
-    stable = [
-        (d, a, stable_q(fams["td3bc"].get((d, a), [])))
-        for d in DATASETS
-        for a in STABLE_Q_ALPHAS
-        if fams["td3bc"].get((d, a))
-    ]
-    if not stable:
-        lines.append("Not run yet (plain TD3BC at alpha 2.5 / 10 / 30 / 100, protocol 4).")
-    for d, a, v in stable:
-        lines.append(f"- plain TD3BC alpha {a:g} on {d}: {v}")
-    if stable:
-        any_bad = any("diverged" in v for _, _, v in stable)
-        verdict = "supported" if any_bad else "not supported (every Q stayed within the guard)"
-        lines.append(f"- verdict: {verdict}")
+    lines += stable_q_claim(fams["td3bc"])
     # (iv) inference-time selection adds little
     lines.append("")
     lines.append("## (iv) Inference-time action selection on top of either policy adds little")
@@ -720,8 +790,11 @@ def write_all(root: str | Path = "results/table1-v5") -> list[Path]:
         "strengths.md": (
             "# Score against the evaluation strength (Figure 5), and the stable-Q zone",
             f"{strength_table(fams)}\n\nTD3BC-MCEP runs: target alpha 2.5, every alpha^e in one "
-            "run. Plain TD3BC columns: separate runs at that alpha (seeds 0 1), with whether the "
-            "divergence guard caught any seed; at alpha 2.5 (the protocol-1 target alpha), the "
+            "run. Plain TD3BC columns: separate runs at that alpha (seeds 0 1), with whether "
+            "its Q stayed bounded: *Q diverged*, the divergence guard stopped a seed; *Q "
+            "overestimated*, a seed's critic mean Q on its batches went past max|r| / (1 - "
+            "discount), the most a discounted return of the data's rewards can be (claims.md "
+            "gives the peaks); at alpha 2.5 (the protocol-1 target alpha), the "
             "TD3BC-MCEP job's own target policy and critic, seeds 0 1, which are plain TD3BC "
             f"at 2.5 bitwise.\n\n{note}",
         ),
