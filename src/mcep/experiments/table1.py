@@ -289,14 +289,19 @@ def q_overshoots(rows: list[dict]) -> dict[int, tuple[float, float]]:
     whose critic's mean Q on its batches (the training rows) ever went past the largest |Q| its
     data allows (:func:`data_q_max`)."""
     gone = diverged_seeds(rows)
-    peaks: dict[int, tuple[float, float]] = {}
+    peak, bound = {}, {}
     for r in rows:
-        q, bound = r.get("q_mean"), r.get(Q_MAX)
-        if "policy" in r or r["seed"] in gone or q is None or not bound or not np.isfinite(q):
+        q = r.get("q_mean")
+        if "policy" in r or r["seed"] in gone or not r.get(Q_MAX) or not np.isfinite(q or np.nan):
             continue
-        peak = max(abs(q), peaks.get(r["seed"], (0.0, 0.0))[0])
-        peaks[r["seed"]] = (peak, bound)
-    return {s: (p, b) for s, (p, b) in sorted(peaks.items()) if p > b}
+        peak[r["seed"]] = max(abs(q), peak.get(r["seed"], 0.0))
+        bound[r["seed"]] = r[Q_MAX]
+    return {s: (peak[s], bound[s]) for s in sorted(peak) if peak[s] > bound[s]}
+
+
+def unstable_seeds(rows: list[dict]) -> set[int]:
+    """The seeds the divergence guard stopped or whose mean Q overshot (:func:`q_overshoots`)."""
+    return set(diverged_seeds(rows)) | set(q_overshoots(rows))
 
 
 def seeds_phrase(seeds) -> str:
@@ -337,7 +342,7 @@ def stable_q_claim(plain: dict) -> list[str]:
     base = TABLE1["TD3BC"][2]
     milder = [(d, a, rows) for d, a, rows in runs if a > base]
     n = sum(len({r["seed"] for r in rows}) for _, _, rows in milder)
-    bad = [(d, a, set(diverged_seeds(rows)) | set(q_overshoots(rows))) for d, a, rows in milder]
+    bad = [(d, a, unstable_seeds(rows)) for d, a, rows in milder]
     bad = [(d, a, seeds) for d, a, seeds in bad if seeds]
     k = sum(len(seeds) for _, _, seeds in bad)
     where = "; ".join(f"{d} alpha {a:g} {seeds_phrase(seeds)}" for d, a, seeds in bad)
@@ -533,7 +538,7 @@ def plot_strengths(fams: dict, path: Path) -> None:
             plain = fams["td3bc"].get((d, a), [])
             if plain:
                 v = scores(plain, "target", a)
-                ok = stable_q(plain) == "Q bounded"
+                ok = not unstable_seeds(plain)
                 mark = {"marker": "s", "color": "tab:green" if ok else "tab:red"}
                 if v:
                     ax.plot([a], [np.mean(v)], ls="none", **mark)
