@@ -13,6 +13,9 @@
 # Acme's head, e543cbd, and later).
 set -u
 core=$1
+# a fresh machine has no environment: make it first (one maker at a time, the other core waits)
+mkdir -p runs
+flock runs/.make.lock make -s .venv/.installed >/dev/null || { echo "$(date -u) no .venv"; exit 1; }
 frozen() {  # frozen COMMIT: the worktree's path, made on first use
   local dir=/work/runs-code-${1:0:7}
   [ -d "$dir/src" ] || git worktree add --detach "$dir" "$1" >&2 || return 1
