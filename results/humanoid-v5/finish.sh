@@ -4,8 +4,8 @@
 # whose records up to there are its result: results/job_state.py) and whose files are not here
 # yet, copy its small files (config.json, run.json, metrics.jsonl; no checkpoints) and, for a
 # finished CRR job, evaluate its final checkpoint with inference-time argmax selection (the
-# paper's CRR-Argmax) into inference/<job>.jsonl. Then `make results`.
-# Safe to run again: it skips what is done. Run it from the repository root.
+# paper's CRR-Argmax) into inference/<job>.jsonl. It leaves the tables alone: run `make results`
+# after it. Safe to run again: it skips what is done. Run it from the repository root.
 #   MCEP=...  the mcep command (default .venv/bin/mcep)
 #   PY=...    the Python that has mcep (default .venv/bin/python)
 set -e
