@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,3 +58,51 @@ def test_runs_only_the_jobs_not_committed(hopper_random, tmp_path):
     (line,) = set(lines)  # the same wrapper both times
     wrapper = Path(line.split()[0])
     assert not wrapper.exists()  # removed at the end
+
+
+def test_a_job_whose_dataset_another_process_makes_comes_after_the_others(hopper_random, tmp_path):
+    """While another core makes a job's dataset (it holds the dataset's flock), this core runs
+    the jobs after it and waits for that maker only when nothing else is left."""
+    later = tmp_path / "d1" / "hopper-later.hdf5"  # missing: another process is making it
+    later.parent.mkdir()
+    sweep = tmp_path / "tiny.toml"
+    sweep.write_text(
+        f'out = "{tmp_path}/runs/tiny"\n[train]\nalgo = "bc"\n'
+        "steps = 20\neval_every = 20\neval_episodes = 1\nbatch_size = 16\nhidden = [8, 8]\n"
+        f'[grid]\ndataset = ["{later}", "{hopper_random}"]\n'
+    )
+    res = tmp_path / "results" / "tiny"
+    res.mkdir(parents=True)
+    finish = tmp_path / "finish.sh"
+    finish.write_text("true\n")
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    (repo / ".venv").symlink_to(sys.prefix)
+    log = tmp_path / "log"
+    with open(f"{later}.lock", "w") as lock, open(log, "w") as out:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # the other maker
+        p = subprocess.Popen(
+            ["bash", str(ROOT / "results" / "run-jobs.sh"), str(sweep), str(res), str(finish)],
+            cwd=repo, env={**os.environ, "CODE": str(ROOT)}, stdout=out,
+            stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        deadline = time.monotonic() + 300
+        while "waiting for the maker" not in log.read_text():
+            assert p.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.5)
+        ran = log.read_text()
+        # the second job ran to its end while the first waited; nothing started the first
+        assert (
+            "hopper-later.hdf5 is being made by another process: dataset=hopper-later later" in ran
+        )
+        assert "start dataset=hopper-random" in ran and "start dataset=hopper-later" not in ran
+        assert (tmp_path / "runs/tiny/dataset=hopper-random/metrics.jsonl").is_file()
+        assert not (tmp_path / "runs/tiny/dataset=hopper-later").exists()
+        shutil.copy(hopper_random, later)  # the maker's dataset, then its lock let go
+        fcntl.flock(lock, fcntl.LOCK_UN)
+        assert p.wait(timeout=300) == 0, log.read_text()
+    ran = log.read_text()
+    assert ran.index("start dataset=hopper-random") < ran.index("start dataset=hopper-later")
+    assert ran.count("start ") == 2 and "make " not in ran  # each job once; this core made none
+    cfg = json.loads((tmp_path / "runs/tiny/dataset=hopper-later/config.json").read_text())
+    assert cfg["dataset"] == str(later)
