@@ -52,11 +52,12 @@ while [ -s "$cmds" ]; do
     ran=1
     if [ -f "$out/config.json" ]; then
       echo "$(date -u) resume $job"
-      mcep train --resume "$out" --no-progress </dev/null || echo "$(date -u) $job: exit $?"
+      mcep train --resume "$out" --no-progress </dev/null || { rc=$?; echo "$(date -u) $job: exit $rc"; }
     else
       echo "$(date -u) start $job"
       # shellcheck disable=SC2086  # the sweep's own command, word for word
-      PYTHONPATH=$CODE/src "$BIN/"$cmd --no-progress </dev/null || echo "$(date -u) $job: exit $?"
+      PYTHONPATH=$CODE/src "$BIN/"$cmd --no-progress </dev/null \
+        || { rc=$?; echo "$(date -u) $job: exit $rc"; }
     fi
     MCEP=$wrap PY=$BIN/python nice bash "$FIN" || echo "$(date -u) $FIN failed"
   done < "$cmds"
