@@ -106,3 +106,42 @@ def test_a_job_whose_dataset_another_process_makes_comes_after_the_others(hopper
     assert ran.count("start ") == 2 and "make " not in ran  # each job once; this core made none
     cfg = json.loads((tmp_path / "runs/tiny/dataset=hopper-later/config.json").read_text())
     assert cfg["dataset"] == str(later)
+
+
+def test_finish_leaves_a_job_whose_follow_ups_another_process_runs(tmp_path):
+    """Both cores run finish.sh after their jobs; a job another finisher holds (its lock under
+    runs/.locks/) is left to it, and done by the next run once that lock is free."""
+    job = "dataset=hopper-medium-v5__seeds=0"
+    run = tmp_path / "runs" / "table1-v5" / "td3bc-mcep" / job
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"seeds": [0], "steps": 20}))
+    (run / "run.json").write_text("{}\n")
+    (run / "metrics.jsonl").write_text('{"step": 20, "seed": 0}\n')
+    (run / "checkpoints" / "step_000000020.npz").write_bytes(b"")  # finished
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "job_state.py").symlink_to(ROOT / "results" / "job_state.py")
+    calls = tmp_path / "calls"
+    fake = tmp_path / "mcep"  # records its calls; choose writes the files it is asked for
+    fake.write_text(
+        f'#!/bin/bash\necho "$1" >> {calls}\n'
+        'if [ "$1" = choose ]; then d=$(dirname "$4"); touch "$4" "$6" "$d/choose.png"; '
+        "else echo '{}'; fi\n"
+    )
+    fake.chmod(0o755)
+    env = {**os.environ, "MCEP": str(fake), "PY": sys.executable}
+    script = ["bash", str(ROOT / "results" / "table1-v5" / "finish.sh")]
+    (tmp_path / "runs" / ".locks").mkdir()
+    with open(tmp_path / "runs" / ".locks" / f"td3bc-mcep__{job}.finish", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # another finisher at work on this job
+        r = subprocess.run(script, cwd=tmp_path, env=env, capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        assert f"td3bc-mcep/{job}: finished by another process" in r.stdout
+        assert not calls.exists() and not (tmp_path / "results" / "table1-v5").exists()
+    r = subprocess.run(script, cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert calls.read_text().split() == ["evaluate"] * 3 + ["choose"]
+    small = tmp_path / "results" / "table1-v5" / "td3bc-mcep" / job
+    assert sorted(p.name for p in small.iterdir()) == ["config.json", "metrics.jsonl", "run.json"]
+    inference = tmp_path / "results/table1-v5/inference/hopper-medium-v5__td3bc-mcep__seeds=0.jsonl"
+    assert inference.read_text() == "{}\n" * 3
+    assert (tmp_path / "results/choose/table1-v5/td3bc-mcep" / job / "choose.png").is_file()

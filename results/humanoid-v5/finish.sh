@@ -19,6 +19,10 @@ for d in runs/humanoid-v5/*/; do
   [ -f "$d/config.json" ] && [ ! -e "$d/.claim" ] || continue
   state=$("$PY" results/job_state.py "$d")   # finished, diverged or unfinished
   [ "$state" != unfinished ] || continue
+  # one finisher per job: both cores run this after their jobs, and a second one would redo the
+  # same evaluations beside the first (the lock goes with the next job's, or at exit)
+  mkdir -p runs/.locks; exec 8>"runs/.locks/$job.finish"
+  flock -n 8 || { echo "$job: finished by another process"; continue; }
   if [ ! -f "$R/$job/metrics.jsonl" ]; then
     mkdir -p "$R/$job"
     cp "$d/config.json" "$d/run.json" "$d/metrics.jsonl" "$R/$job/"
