@@ -44,7 +44,7 @@ while [ -s "$cmds" ]; do
       if [ ! -f "$ds" ]; then
         echo "$(date -u) make $ds"
         env -u PJRT_NPROC PYTHONPATH="$CODE/src" "$BIN/mcep" data make "$(basename "$ds" .hdf5)" \
-          --out "$ds" --no-progress </dev/null 9>&-
+          --out "$ds" --no-progress </dev/null
       fi
       exec 9>&-
       [ -f "$ds" ] || { echo "$(date -u) no dataset $ds: $job skipped"; continue; }
@@ -52,7 +52,8 @@ while [ -s "$cmds" ]; do
     ran=1
     if [ -f "$out/config.json" ]; then
       echo "$(date -u) resume $job"
-      mcep train --resume "$out" --no-progress </dev/null || { rc=$?; echo "$(date -u) $job: exit $rc"; }
+      mcep train --resume "$out" --no-progress </dev/null \
+        || { rc=$?; echo "$(date -u) $job: exit $rc"; }
     else
       echo "$(date -u) start $job"
       # shellcheck disable=SC2086  # the sweep's own command, word for word

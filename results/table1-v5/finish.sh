@@ -4,8 +4,8 @@
 # results/job_state.py) and whose files are not here yet, copy its small files (config.json,
 # run.json, metrics.jsonl; no checkpoints); on the finished jobs of the MCEP families, run
 # protocol 3 (inference-time selection) and `mcep choose` on the final checkpoint. It leaves the
-# tables alone: run `make results` after it. Safe to run again: it skips what is done. Run it from the repository root, beside
-# the jobs, e.g. `nice bash results/table1-v5/finish.sh`.
+# tables alone: run `make results` after it. Safe to run again: it skips what is done. Run it
+# from the repository root, beside the jobs, e.g. `nice bash results/table1-v5/finish.sh`.
 #   MCEP=...  the mcep command (default .venv/bin/mcep)
 #   PY=...    the Python that has mcep (default .venv/bin/python)
 set -e
