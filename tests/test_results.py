@@ -517,6 +517,29 @@ def test_selection_claim_keeps_families_apart_and_pairs_seeds(tmp_path):
     assert "| hopper-medium-v5 | awac-mcep | evaluation 1 | 99.0 +- 0.0 (2) |" in table
 
 
+def test_two_losses_are_not_counted_as_mcep_gaining_more(tmp_path):
+    """MCEP -4 against the target and softmax on the target -14: MCEP loses less, and the
+    verdict does not count it among the datasets where MCEP gains more."""
+    from mcep.experiments.table1 import load_inference, selection_claim
+
+    inference = tmp_path / "inference"
+    inference.mkdir()
+    for seed in (0, 1):
+        recs = [("target", 1.0, "none", 50.0), ("target", 1.0, "softmax", 36.0 + seed),
+                ("evaluation", 0.6, "none", 46.0 + seed)]  # fmt: skip
+        rows = [{"seed": seed, "policy": p, "strength": s, "normalized_score": x,
+                 "selection": {"method": m}} for p, s, m, x in recs]  # fmt: skip
+        lines = [json.dumps(r) for r in rows]
+        path = inference / f"hopper-medium-v5__awac-mcep__seeds={seed}.jsonl"
+        path.write_text("\n".join(lines) + "\n")
+    lines = selection_claim(load_inference(tmp_path))
+    assert (
+        "- awac-mcep hopper-medium-v5: MCEP (evaluation 0.6) - target = -3.5; "
+        "target + softmax - target = -13.5: neither gains; MCEP loses less" in lines
+    )
+    assert "in 0 of 1 dataset(s)" in lines[-1]
+
+
 def test_committed_tables_and_figures_are_what_the_raw_files_give(tmp_path):
     """`make results` on the committed raw files writes the committed bytes: no table or figure
     under results/ is stale or edited by hand (else: run `make results` and commit). Figures

@@ -448,7 +448,8 @@ def gain_verdict(m: float, se: float, n: int) -> str:
 def selection_claim(inference: list[dict]) -> list[str]:
     """Claim (iv) on the target and the paper's evaluation policy of each family: what argmax /
     softmax selection adds to each, and whether MCEP (evaluation policy, no selection) gains
-    more over the target than selection on the target does (the paper's section 5.4)."""
+    more over the target than selection on the target does (the paper's section 5.4); MCEP
+    gains more only where it gains at all."""
     groups = inference_groups(inference)
     lines, small, cases, mcep_more, compared = [], 0, 0, 0, 0
     for name_t, name_e in (("TD3BC", "TD3BC-MCEP"), ("AWAC", "AWAC-MCEP")):
@@ -479,12 +480,14 @@ def selection_claim(inference: list[dict]) -> list[str]:
             if g_mcep is not None and sel_gains:
                 best, method = max(sel_gains)
                 compared += 1
-                mcep_more += g_mcep[0] > best
-                who = (
-                    "MCEP gains more"
-                    if g_mcep[0] > best
-                    else "selection on the target does as well or better"
-                )
+                # "gains more" only for a gain: two losses are not a win for MCEP
+                mcep_more += g_mcep[0] > max(best, 0.0)
+                if g_mcep[0] <= best:
+                    who = "selection on the target does as well or better"
+                elif g_mcep[0] > 0:
+                    who = "MCEP gains more"
+                else:
+                    who = "neither gains; MCEP loses less"
                 lines.append(
                     f"- {fam} {d}: MCEP (evaluation {s_e:g}) - target = {g_mcep[0]:+.1f}; "
                     f"target + {method} - target = {best:+.1f}: {who}"
