@@ -458,36 +458,42 @@ def test_gain_verdict_needs_the_interval_inside_the_small_band():
     assert gain_verdict(-8.0, 0.0, 1) == "hurts on one seed, no error bar"
 
 
+def selection_record(seed, policy, strength, method, score):
+    """One protocol-3 record as `mcep evaluate --json` writes it (the fields claim (iv) reads)."""
+    return {"seed": seed, "policy": policy, "strength": strength, "normalized_score": score,
+            "selection": {"method": method}}  # fmt: skip
+
+
+def write_inference(folder, family, seed, recs, dataset="hopper-medium-v5"):
+    path = folder / f"{dataset}__{family}__seeds={seed}.jsonl"
+    path.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+
+
 def test_selection_claim_keeps_families_apart_and_pairs_seeds(tmp_path):
     from mcep.experiments.table1 import inference_table, load_inference, selection_claim
 
     inference = tmp_path / "inference"
     inference.mkdir()
 
-    def rec(seed, policy, strength, method, score):
-        return {"seed": seed, "policy": policy, "strength": strength, "normalized_score": score,
-                "selection": {"method": method}}  # fmt: skip
-
     for seed in (0, 1):
         td3 = [
-            rec(seed, "target", 2.5, "none", 40.0 + seed),
-            rec(seed, "target", 2.5, "argmax", 50.0 + seed),
+            selection_record(seed, "target", 2.5, "none", 40.0 + seed),
+            selection_record(seed, "target", 2.5, "argmax", 50.0 + seed),
         ]
         td3 += [
-            rec(seed, "evaluation", 10.0, "none", 60.0 + seed),
-            rec(seed, "evaluation", 1.0, "none", 1.0),
+            selection_record(seed, "evaluation", 10.0, "none", 60.0 + seed),
+            selection_record(seed, "evaluation", 1.0, "none", 1.0),
         ]
         awac = [
-            rec(seed, "target", 1.0, "none", 30.0),
-            rec(seed, "target", 1.0, "softmax", 31.0 + 2 * seed),
+            selection_record(seed, "target", 1.0, "none", 30.0),
+            selection_record(seed, "target", 1.0, "softmax", 31.0 + 2 * seed),
         ]
         awac += [
-            rec(seed, "evaluation", 0.6, "none", 32.0),
-            rec(seed, "evaluation", 1.0, "none", 99.0),
+            selection_record(seed, "evaluation", 0.6, "none", 32.0),
+            selection_record(seed, "evaluation", 1.0, "none", 99.0),
         ]
         for family, recs in (("td3bc-mcep", td3), ("awac-mcep", awac)):
-            path = inference / f"hopper-medium-v5__{family}__seeds={seed}.jsonl"
-            path.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+            write_inference(inference, family, seed, recs)
     records = load_inference(tmp_path)
     lines = selection_claim(records)
     # TD3BC: argmax on the target +10 on both seeds (helps); MCEP +20 beats it
@@ -525,13 +531,12 @@ def test_two_losses_are_not_counted_as_mcep_gaining_more(tmp_path):
     inference = tmp_path / "inference"
     inference.mkdir()
     for seed in (0, 1):
-        recs = [("target", 1.0, "none", 50.0), ("target", 1.0, "softmax", 36.0 + seed),
-                ("evaluation", 0.6, "none", 46.0 + seed)]  # fmt: skip
-        rows = [{"seed": seed, "policy": p, "strength": s, "normalized_score": x,
-                 "selection": {"method": m}} for p, s, m, x in recs]  # fmt: skip
-        lines = [json.dumps(r) for r in rows]
-        path = inference / f"hopper-medium-v5__awac-mcep__seeds={seed}.jsonl"
-        path.write_text("\n".join(lines) + "\n")
+        recs = [
+            selection_record(seed, "target", 1.0, "none", 50.0),
+            selection_record(seed, "target", 1.0, "softmax", 36.0 + seed),
+            selection_record(seed, "evaluation", 0.6, "none", 46.0 + seed),
+        ]
+        write_inference(inference, "awac-mcep", seed, recs)
     lines = selection_claim(load_inference(tmp_path))
     assert (
         "- awac-mcep hopper-medium-v5: MCEP (evaluation 0.6) - target = -3.5; "

@@ -480,14 +480,13 @@ def selection_claim(inference: list[dict]) -> list[str]:
             if g_mcep is not None and sel_gains:
                 best, method = max(sel_gains)
                 compared += 1
-                # "gains more" only for a gain: two losses are not a win for MCEP
-                mcep_more += g_mcep[0] > max(best, 0.0)
                 if g_mcep[0] <= best:
                     who = "selection on the target does as well or better"
                 elif g_mcep[0] > 0:
                     who = "MCEP gains more"
-                else:
+                else:  # two losses are not a win for MCEP
                     who = "neither gains; MCEP loses less"
+                mcep_more += who == "MCEP gains more"
                 lines.append(
                     f"- {fam} {d}: MCEP (evaluation {s_e:g}) - target = {g_mcep[0]:+.1f}; "
                     f"target + {method} - target = {best:+.1f}: {who}"
