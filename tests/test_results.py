@@ -243,6 +243,14 @@ def test_choose_tally_sets_each_choice_beside_the_online_best_and_the_fixed_rule
     assert "| mcep choose (FQE) | 2 | 1 | 5.00 |" in text
     assert "| always the paper's strength | 2 | 0 | 12.50 |" in text
     assert "| always the target | 2 | 1 | 10.00 |" in text
+    assert "left out" not in text
+    # a job whose choice cannot be made any more is named with its reason, and not counted
+    gone = folder / "td3bc-mcep" / "c"
+    gone.mkdir()
+    (gone / "choose.json.missing").write_text("its final checkpoint\nwas lost\n")
+    text = write_tally(folder, "results/choose/table1-v5").read_text()
+    assert "- td3bc-mcep c: its final checkpoint was lost" in text
+    assert "| mcep choose (FQE) | 2 | 1 | 5.00 |" in text
     assert (
         "| td3bc-mcep | a | 300000 | evaluation 10 | 50.0 | evaluation 30 | 60.0 | 10.0 |" in text
     )
@@ -445,6 +453,12 @@ def test_progress_counts_committed_jobs_and_their_follow_ups(tmp_path):
     waiting = text.split("## Jobs not committed yet")[1]
     assert "`dataset=hopper-medium-v5__seeds=3`" in waiting
     assert "seeds=0`" not in waiting and "seeds=2`" not in waiting
+    gaps = text.split("## Finished jobs whose follow-ups are missing")[1].split("##")[0]
+    missing = "table1-v5/inference/hopper-medium-v5__awac-mcep__seeds=1.jsonl"
+    assert gaps.strip() == f"- `dataset=hopper-medium-v5__seeds=1`: `{missing}`: not run yet"
+    (results / (missing + ".missing")).write_text("its run directory was lost\n")
+    text = write_progress(results, sweeps).read_text()
+    assert f"`{missing}`: its run directory was lost" in text
 
 
 def test_gain_verdict_needs_the_interval_inside_the_small_band():

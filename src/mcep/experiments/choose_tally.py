@@ -6,7 +6,8 @@ it beside the policy that scored best online at the same checkpoint (the run's o
 which the choice never reads) and beside two rules that need no choice at all: always the
 paper's evaluation strength, and always the target policy. Regret = online best - the rule's
 online score, in normalised points; a rule is only worth its cost if its regret is smaller than
-the fixed rules'.
+the fixed rules'. A job with ``choose.json.missing`` in place of ``choose.json`` is listed
+as left out, with that file's reason.
 """
 
 from __future__ import annotations
@@ -59,11 +60,22 @@ def tally_rows(folder: Path) -> list[dict]:
     return rows
 
 
+def left_out(folder: Path) -> list[tuple[str, str, str]]:
+    """(family, job, why) for each job folder under ``folder`` whose choice cannot be made."""
+    from mcep.experiments.progress import why_missing
+
+    return [
+        (p.parent.parent.name, p.parent.name, why_missing(p.parent / "choose.json"))
+        for p in sorted(folder.glob("*/*/choose.json.missing"))
+        if not (p.parent / "choose.json").is_file()
+    ]
+
+
 def _fmt(v, f="{:.1f}") -> str:
     return "-" if v is None else f.format(v)
 
 
-def tally_markdown(rows: list[dict], source: str) -> str:
+def tally_markdown(rows: list[dict], source: str, missing=()) -> str:
     lines = [
         "# `mcep choose` on the finished jobs of issue 10, against the online best",
         "",
@@ -87,6 +99,10 @@ def tally_markdown(rows: list[dict], source: str) -> str:
             f"{_fmt(reg(r['target_score']))} | {_fmt(r['rank_correlation'], '{:+.2f}')} |"
         )
     lines.append("")
+    if missing:
+        lines += ["Finished jobs left out (no choice could be made):", ""]
+        lines += [f"- {family} {job}: {why}" for family, job, why in missing]
+        lines.append("")
     if not rows:
         lines.append("No finished job has been through `mcep choose` yet.")
         return "\n".join(lines) + "\n"
@@ -113,5 +129,5 @@ def write_tally(folder: Path, label: str) -> Path:
     """``<folder>.md`` (e.g. ``results/choose/table1-v5.md``) from ``folder``'s choices;
     ``label``: how the text names ``folder`` (a path relative to the repository)."""
     path = folder.with_suffix(".md")
-    path.write_text(tally_markdown(tally_rows(folder), label))
+    path.write_text(tally_markdown(tally_rows(folder), label, left_out(folder)))
     return path

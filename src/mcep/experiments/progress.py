@@ -6,7 +6,9 @@ A sweep's jobs write to ``runs/<X>/<job>``; the finish scripts copy a job that i
 final step, *diverged* when the divergence guard stopped every seed (its records up to there
 are its result), and *cut short* otherwise (which the finish scripts never copy). For the MCEP
 families of issue 10 the follow-ups are protocol 3 (``mcep evaluate --select``) and ``mcep
-choose``; for the Humanoid CRR jobs, CRR-Argmax (``mcep evaluate --select argmax``).
+choose``; for the Humanoid CRR jobs, CRR-Argmax (``mcep evaluate --select argmax``). A
+follow-up that cannot be run any more (its job's final checkpoint is gone) is explained by a
+committed text file beside where its output would be: ``<file>.missing`` (see ``why_missing``).
 """
 
 from __future__ import annotations
@@ -55,13 +57,22 @@ def follow_up_files(results: Path, out: Path, job) -> list[Path]:
     return []
 
 
+def why_missing(path: Path) -> str:
+    """Why the follow-up file ``path`` is absent: the text of ``<path>.missing`` when committed,
+    else that it has not run yet."""
+    note = path.with_name(path.name + ".missing")
+    if note.is_file():
+        return " ".join(note.read_text().split())
+    return "not run yet"
+
+
 def sweep_progress(results: Path, sweep_file: Path) -> dict:
     from mcep.sweep import load_sweep
 
     out, jobs = load_sweep(sweep_file)
     here = results / out.relative_to("runs")
     counts = {"finished": 0, "diverged": 0, "cut short": 0, "not yet": 0}
-    waiting, follow_done, follow_due = [], 0, 0
+    waiting, follow_done, follow_due, missing = [], 0, 0, []
     for job in jobs:
         state = committed_state(here / job.name, job.config.run.steps, job.config.run.seeds)
         counts[state] += 1
@@ -71,12 +82,14 @@ def sweep_progress(results: Path, sweep_file: Path) -> dict:
         if state == "finished" and files:
             follow_due += 1
             follow_done += all(f.is_file() for f in files)
+            missing += [(job.name, f, why_missing(f)) for f in files if not f.is_file()]
     return {
         "jobs": len(jobs),
         **counts,
         "waiting": waiting,
         "follow_done": follow_done,
         "follow_due": follow_due,
+        "missing": missing,
         "folder": str(here.relative_to(results)),
     }
 
@@ -86,7 +99,7 @@ def write_progress(results: Path, sweeps_dir: Path) -> Path | None:
     if not found:
         return None
     header = ["sweep", "what", "jobs", "finished", "diverged", "not yet", "follow-ups done"]
-    rows, lists = [], []
+    rows, lists, gaps = [], [], []
     for path, what in found:
         p = sweep_progress(results, path)
         follow = f"{p['follow_done']} of {p['follow_due']}" if p["follow_due"] else "-"
@@ -104,6 +117,7 @@ def write_progress(results: Path, sweeps_dir: Path) -> Path | None:
         )
         names = "\n".join(f"- `{n}`" for n in p["waiting"]) or "- none"
         lists.append(f"### `{path.name}` (into `results/{p['folder']}/`)\n\n{names}")
+        gaps += [f"- `{name}`: `{f.relative_to(results)}`: {why}" for name, f, why in p["missing"]]
     text = "\n\n".join(
         [
             "# How far the long runs have come (issues 10 and 15)",
@@ -113,6 +127,8 @@ def write_progress(results: Path, sweeps_dir: Path) -> Path | None:
             "records up to there are its result. *Follow-ups*: protocol 3 and `mcep choose` on "
             "a finished MCEP job of issue 10; CRR-Argmax on a finished Humanoid CRR job.",
             markdown_table(header, rows),
+            "## Finished jobs whose follow-ups are missing",
+            "\n".join(gaps) or "- none",
             "## Jobs not committed yet, in the order their sweep runs them",
             *lists,
         ]
