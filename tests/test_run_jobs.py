@@ -145,3 +145,74 @@ def test_finish_leaves_a_job_whose_follow_ups_another_process_runs(tmp_path):
     inference = tmp_path / "results/table1-v5/inference/hopper-medium-v5__td3bc-mcep__seeds=0.jsonl"
     assert inference.read_text() == "{}\n" * 3
     assert (tmp_path / "results/choose/table1-v5/td3bc-mcep" / job / "choose.png").is_file()
+
+
+def test_redo_stands_in_for_a_lost_run_only_when_it_is_that_run(hopper_random, tmp_path):
+    """results/table1-v5/redo.sh re-runs a committed job whose run directory was lost: its
+    follow-ups run only when the re-run read the same dataset copy and logged the committed
+    metrics.jsonl byte for byte; a re-run that differs is moved aside and nothing reads it."""
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    (repo / ".venv").symlink_to(sys.prefix)
+    sweep = tmp_path / "tiny.toml"
+    sweep.write_text(
+        'out = "runs/table1-v5/bc-mcep"\n[train]\nalgo = "bc"\n'
+        "steps = 40\neval_every = 20\nlog_every = 10\neval_episodes = 1\nbatch_size = 16\n"
+        f'hidden = [8, 8]\n[grid]\ndataset = ["{hopper_random}"]\nseeds = [[0], [1]]\n'
+    )
+    job = "dataset=hopper-random__seeds=0"
+    run = repo / "runs" / "table1-v5" / "bc-mcep" / job
+    # the job as it once ran: its small files committed, its run directory then lost
+    cmd = [str(Path(sys.prefix) / "bin" / "mcep"), "train", "bc", "--dataset", str(hopper_random)]
+    cmd += ["--steps", "40", "--eval-every", "20", "--log-every", "10", "--eval-episodes", "1"]
+    cmd += ["--batch-size", "16", "--hidden", "8", "8", "--seeds", "0", "--out", str(run)]
+    cmd += ["--no-progress"]
+    env = {**os.environ, "PJRT_NPROC": "1", "PYTHONPATH": str(ROOT / "src")}
+    subprocess.run(cmd, cwd=repo, env=env, check=True, capture_output=True, timeout=600)
+    committed = repo / "results" / "table1-v5" / "bc-mcep" / job
+    committed.mkdir(parents=True)
+    for name in ("config.json", "run.json", "metrics.jsonl"):
+        shutil.copy(run / name, committed / name)
+    good = (committed / "metrics.jsonl").read_text()
+    assert good.count("\n") >= 4
+    shutil.rmtree(run)
+    calls = tmp_path / "calls"
+    fake = tmp_path / "mcep"  # the follow-ups: records its calls, writes what choose is asked for
+    fake.write_text(
+        f'#!/bin/bash\necho "$1 $2" >> {calls}\n'
+        'if [ "$1" = choose ]; then d=$(dirname "$4"); touch "$4" "$6" "$d/choose.png"; '
+        "else echo '{}'; fi\n"
+    )
+    fake.chmod(0o755)
+    env = {**os.environ, "CODE": str(ROOT), "SWEEPS": str(sweep), "MCEP": str(fake)}
+    env["REDO_POLL_S"] = "1"
+    script = ["bash", str(ROOT / "results" / "table1-v5" / "redo.sh"), "bc-mcep", job]
+    choose = repo / "results" / "choose" / "table1-v5" / "bc-mcep" / job
+    choose.mkdir(parents=True)
+    (choose / "choose.json.missing").write_text("lost\n")
+
+    # a committed file that this code does not give (one logged number off): stopped, aside
+    lines = good.splitlines(keepends=True)
+    lines[2] = lines[2].replace('"seed": 0', '"seed": 0, "x": 1')
+    assert "".join(lines) != good
+    (committed / "metrics.jsonl").write_text("".join(lines))
+    r = subprocess.run(script, cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "metrics.jsonl differs from the committed file: stopped" in r.stdout
+    assert not run.exists() and (repo / "runs/redo-failed/bc-mcep" / job / "config.json").is_file()
+    assert not calls.exists() and (choose / "choose.json.missing").is_file()
+    assert not (repo / "results/table1-v5/redo").exists()
+
+    # the committed file as the job wrote it: the re-run is that run, and the follow-ups run
+    (committed / "metrics.jsonl").write_text(good)
+    r = subprocess.run(script, cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert (run / "metrics.jsonl").read_text() == good
+    assert calls.read_text().split("\n")[:-1] == [f"evaluate {run.relative_to(repo)}"] * 3 + [
+        f"choose {run.relative_to(repo)}"
+    ]
+    assert (choose / "choose.json").is_file() and not (choose / "choose.json.missing").exists()
+    inference = repo / "results/table1-v5/inference/hopper-random__bc-mcep__seeds=0.jsonl"
+    assert inference.read_text() == "{}\n" * 3
+    record = (repo / "results/table1-v5/redo" / f"bc-mcep__{job}.txt").read_text()
+    assert "byte-identical" in record and f"--out runs/table1-v5/bc-mcep/{job}" in record
