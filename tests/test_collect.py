@@ -184,15 +184,15 @@ def test_minari_export_loads_with_minari(tmp_path, monkeypatch):
 @pytest.mark.parametrize("slug", ["hopper-v5", "halfcheetah-v5", "walker2d-v5", "humanoid-v5"])
 def test_committed_policies_reproduce_their_recorded_returns(slug):
     """The first evaluation episode of each committed policy, as its file records it; on a CPU
-    kind with returns of its own (tests/golden/cpu/<kind>/policy_returns.json: rollouts round
-    otherwise there and part ways), as that file records them."""
-    from pathlib import Path
+    kind with returns of its own (tests/golden/cpu/<kind>/policy_returns.json, golden.kind_names:
+    rollouts round otherwise there and part ways), as that file records them."""
+
+    from golden import own_recording
 
     from mcep.collect.policies import ASSETS, EVAL_SEED_BASE, episode_returns, numpy_policy
-    from mcep.cores import cpu_kind
 
-    own = Path(__file__).parent / "golden" / "cpu" / cpu_kind() / "policy_returns.json"
-    kind_returns = json.loads(own.read_text())["returns"].get(slug, {}) if own.is_file() else {}
+    own = own_recording("policy_returns.json")
+    kind_returns = json.loads(own[1].read_text())["returns"].get(slug, {}) if own else {}
 
     found = [r for r in ("medium", "expert") if (ASSETS / slug / f"{r}.npz").exists()]
     if not found:

@@ -135,3 +135,33 @@ def test_every_committed_sac_policy_records_its_thread_count():
         "walker2d-v5": 2,
         "humanoid-v5": 1,
     }
+
+
+def test_blas_kind_names_the_kernels_numpy_runs_on(monkeypatch, tmp_path):
+    import re
+
+    import numpy
+
+    from mcep import cores
+
+    if numpy.__config__.CONFIG["Build Dependencies"]["blas"]["name"] == "scipy-openblas":
+        kind = cores.blas_kind()  # OpenBLAS's own name of the core it picked, e.g. Haswell
+        assert kind is not None and re.fullmatch(r"openblas-[A-Za-z0-9_]+", kind), kind
+        assert kind != "openblas-" and cores.blas_kind() == kind
+    # a NumPy without its bundled OpenBLAS: no name, rather than a guess
+    fake = tmp_path / "numpy"
+    fake.mkdir()
+    monkeypatch.setattr(numpy, "__file__", str(fake / "__init__.py"))
+    assert cores.blas_kind() is None
+
+
+def test_golden_kind_names_put_the_blas_kernels_first(monkeypatch):
+    from golden import kind_names
+
+    from mcep import cores
+
+    monkeypatch.setattr(cores, "cpu_kind", lambda: "x86_64-avx512f")
+    monkeypatch.setattr(cores, "blas_kind", lambda: "openblas-Haswell")
+    assert kind_names() == ["x86_64-avx512f+openblas-Haswell", "x86_64-avx512f"]
+    monkeypatch.setattr(cores, "blas_kind", lambda: None)
+    assert kind_names() == ["x86_64-avx512f"]

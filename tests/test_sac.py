@@ -169,13 +169,13 @@ def test_collection_equals_recorded(tmp_path, case, interrupted):
     # the online loop leaves the very bytes that the loop before the collection-speed work
     # left (tests/golden/sac_record.py): final state, replay rows, policy snapshots,
     # checkpoint and progress rows, also when killed mid-run and resumed
-    from golden.sac_record import fixture_for, machine, run_case
-
-    from mcep.cores import cpu_kind
+    from golden import own_recording
+    from golden.sac_record import FIXTURE, machine, run_case
 
     # this CPU kind's own digests where recorded (tests/golden/cpu/<kind>/), else the first
-    recorded = json.loads(fixture_for(cpu_kind()).read_text())
-    here = machine() | ({"cpu_kind": cpu_kind()} if "cpu_kind" in recorded["versions"] else {})
+    own = own_recording("sac_collect.json")
+    recorded = json.loads((own[1] if own else FIXTURE).read_text())
+    here = machine() | ({"cpu_kind": own[0]} if own else {})
     if recorded["versions"] != here:
         pytest.skip(f"digests recorded with {recorded['versions']}, here {here}")
     digest = run_case(case, tmp_path / case, interrupted=interrupted)

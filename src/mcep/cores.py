@@ -72,6 +72,32 @@ def cpu_kind() -> str:
     return f"{machine}-{isa}" if isa else machine
 
 
+def blas_kind() -> str | None:
+    """The BLAS kernels NumPy's matrix products run on ("openblas-Haswell", "openblas-SkylakeX"),
+    or None where NumPy's bundled OpenBLAS cannot say. They decide NumPy's rounding, as the ISA
+    decides XLA's: one ISA can meet other kernels (an AVX-512 AMD EPYC on which OpenBLAS picks
+    its Haswell ones rounds a NumPy policy's rollouts as an AVX2 Intel does, and XLA's numbers
+    as an AVX-512 Intel does), so a kind whose numbers mix both needs both names."""
+    import ctypes
+    import glob
+
+    import numpy
+
+    here = os.path.dirname(numpy.__file__)
+    for path in sorted(glob.glob(os.path.join(here, "..", "numpy.libs", "*openblas*"))):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename"):
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn.restype = ctypes.c_char_p
+                core = fn()
+                return f"openblas-{core.decode()}" if core else None
+    return None
+
+
 def default_xla_threads() -> None:
     """Fix XLA's CPU thread pool at XLA_THREADS_DEFAULT unless the user chose one (mcep's
     import does this, before anything starts JAX's CPU client)."""

@@ -119,16 +119,9 @@ def machine() -> dict[str, str]:
     }
 
 
-def fixture_for(kind: str | None) -> Path:
-    """The digests of CPU kind ``kind`` (mcep.cores.cpu_kind) where they were recorded on it;
-    else the first ones (their kind was not recorded)."""
-    own = HERE / "cpu" / str(kind) / "sac_collect.json"
-    return own if kind and own.is_file() else FIXTURE
-
-
 def main(argv: list[str]) -> int:
-    """``--cpu-kind KIND``: record that kind's own digests (under cpu/KIND/; the old code may
-    not know mcep.cores.cpu_kind, so the kind is given)."""
+    """``--cpu-kind KIND``: record that kind's own digests (under cpu/KIND/, KIND one of
+    golden.kind_names(); the old code may not know mcep.cores, so the kind is given)."""
     import mcep
 
     kind = argv[argv.index("--cpu-kind") + 1] if "--cpu-kind" in argv else None
