@@ -76,8 +76,9 @@ def blas_kind() -> str | None:
     """The BLAS kernels NumPy's matrix products run on ("openblas-Haswell", "openblas-SkylakeX"),
     or None where NumPy's bundled OpenBLAS cannot say. They decide NumPy's rounding, as the ISA
     decides XLA's: one ISA can meet other kernels (an AVX-512 AMD EPYC on which OpenBLAS picks
-    its Haswell ones rounds a NumPy policy's rollouts as an AVX2 Intel does, and XLA's numbers
-    as an AVX-512 Intel does), so a kind whose numbers mix both needs both names."""
+    its Haswell ones rounds a NumPy policy's rollouts as the project's AVX2 machine does, and
+    XLA's numbers as its first, AVX-512 machines do), so a kind whose numbers mix both needs
+    both names."""
     import ctypes
     import glob
 
