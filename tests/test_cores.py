@@ -147,7 +147,7 @@ def test_blas_kind_names_the_kernels_numpy_runs_on(monkeypatch, tmp_path):
     if numpy.__config__.CONFIG["Build Dependencies"]["blas"]["name"] == "scipy-openblas":
         kind = cores.blas_kind()  # OpenBLAS's own name of the core it picked, e.g. Haswell
         assert kind is not None and re.fullmatch(r"openblas-[A-Za-z0-9_]+", kind), kind
-        assert kind != "openblas-" and cores.blas_kind() == kind
+        assert cores.blas_kind() == kind  # the same name each time it is asked
     # a NumPy without its bundled OpenBLAS: no name, rather than a guess
     fake = tmp_path / "numpy"
     fake.mkdir()

@@ -1,6 +1,7 @@
 #!/bin/bash
 # Issue 10: re-run a committed job whose run directory was lost before its follow-ups were done,
-# to get its final checkpoint back, and then run the follow-ups (finish.sh). A re-run stands in
+# to get its final checkpoint back, and then run finish.sh's follow-ups (the same commands, run
+# here under finish.sh's per-job lock, so the two never do one job at once). A re-run stands in
 # for the lost run only when it *is* that run, bit for bit: same dataset copy (run.json's dataset
 # episodes, transitions and mean return) and every line of metrics.jsonl identical to the
 # committed file. This script checks both as the run goes (each new metrics line, every 30 s)
