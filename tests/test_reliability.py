@@ -114,19 +114,34 @@ def test_the_last_healthy_checkpoint_of_a_diverged_seed_is_kept(hopper_random, t
 # one writer per run directory
 
 
-def wait_for(path: Path, timeout: float = 120.0) -> None:
+def wait_for(path: Path, proc: subprocess.Popen, log: Path, timeout: float = 300.0) -> None:
+    """Wait for ``proc`` to write ``path``. If it exits first, or is still without it after
+    ``timeout`` seconds (the file comes in ~10 s here), fail with its stderr; a process still
+    running is sent SIGABRT first, so Python's fault handler adds every thread's stack."""
     t0 = time.time()
     while not path.exists():
-        assert time.time() - t0 < timeout, f"{path} never appeared"
-        time.sleep(0.2)
+        if proc.poll() is None and time.time() - t0 < timeout:
+            time.sleep(0.2)
+            continue
+        what = f"exited with {proc.returncode}" if proc.poll() is not None else "still running"
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGABRT)
+            proc.wait(timeout=60)
+        raise AssertionError(
+            f"{path} not written after {time.time() - t0:.0f} s; the writer {what}; "
+            f"its stderr:\n{log.read_text(errors='replace')[-20000:]}"
+        )
 
 
 def test_a_second_writer_is_refused_and_the_first_run_is_untouched(hopper_random, tmp_path):
     out = tmp_path / "run"
     args = [sys.executable, "-m", "mcep.cli", *map(str, td3bc_args(hopper_random, out, 10**6))]
-    first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log = tmp_path / "first.stderr"
+    with log.open("w") as err:
+        env = {**os.environ, "PYTHONFAULTHANDLER": "1"}
+        first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=err, env=env)
     try:
-        wait_for(out / "checkpoints" / "step_000000200.npz")
+        wait_for(out / "checkpoints" / "step_000000200.npz", first, log)
         second = subprocess.run(
             [sys.executable, "-m", "mcep.cli", "train", "--resume", str(out), "--no-progress"],
             capture_output=True,
