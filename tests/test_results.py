@@ -313,6 +313,29 @@ def test_humanoid_comparison_cells_and_the_papers_finding(tmp_path):
     assert (root / "curves.png").is_file()
 
 
+def test_humanoid_settings_name_what_each_job_ran(tmp_path):
+    from mcep.experiments.humanoid import load_jobs, load_settings, settings_table
+
+    root = tmp_path / "humanoid-v5"
+    bc = {"algo": "bc-10", "dataset": "data/humanoid-medium-v5.hdf5", "top_fraction": 0.1,
+          "actor_lr": 0.001, "normalize_states": True}  # fmt: skip
+    _write_job(root / "bc0", bc, [_row(20, 0, "target", 0.0, 5.0, 50.0, "none")])
+    iql = {"algo": "iql", "dataset": "data/humanoid-medium-expert-v5.hdf5", "expectile": 0.7,
+           "normalize_states": True}  # fmt: skip
+    _write_job(root / "iql0", iql, [_row(20, 0, "target", 10.0, 5.0, 50.0, "beta")])
+    # a second seed run on raw states: both settings are shown
+    _write_job(root / "iql1", {**iql, "normalize_states": False},
+               [_row(20, 1, "target", 10.0, 5.0, 50.0, "beta")])  # fmt: skip
+    crr = {"algo": "crr", "dataset": "data/humanoid-medium-v5.hdf5"}  # raw states, the default
+    _write_job(root / "crr0", crr, [_row(20, 0, "target", 1.0, 5.0, 50.0, "beta")])
+    text = settings_table(load_jobs(root), load_settings(root))
+    assert "| medium | top 10%, actor lr 0.001 | - | beta 1 | beta 1 | - | - | - |" in text
+    assert (
+        "| medium-expert | - | - | - | - | beta 10, expectile 0.7, standardised states / "
+        "expectile 0.7 | - | - |" in text
+    )
+
+
 def test_humanoid_state_check_sets_raw_beside_standardised_iql(tmp_path):
     from mcep.experiments.humanoid import write_comparison
 
@@ -330,7 +353,7 @@ def test_humanoid_state_check_sets_raw_beside_standardised_iql(tmp_path):
     page = root / "checks" / "iql-raw-states.md"
     assert page in written
     text = page.read_text()
-    assert "| update | (1) raw states | (2) standardised states |" in text
+    assert "| update | (1) raw states | (2) standardised states, the comparison's job |" in text
     assert "| 10 | 300 (3.0) | 900 (9.0) |" in text
     assert "| 20 |  | 1250 (12.5) |" in text
     assert "5000" not in text

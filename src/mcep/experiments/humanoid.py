@@ -167,7 +167,37 @@ def comparison_table(jobs: dict, which: str, key: str) -> str:
     return markdown_table(["dataset", *COLUMNS], rows)
 
 
-def settings_table(jobs: dict) -> str:
+def _config_setting(algo: str, config: dict) -> str:
+    """What a settings cell shows of a job's config.json besides its strength: 10%-BC's
+    fraction and learning rate, IQL's expectile, and states standardised where the official
+    code of IQL and CRR uses raw ones."""
+    parts = []
+    if algo == "bc-10":
+        parts += [f"top {config['top_fraction']:.0%}", f"actor lr {config['actor_lr']:g}"]
+    if algo == "iql":
+        parts.append(f"expectile {config['expectile']:g}")
+    if algo in ("iql", "crr") and config.get("normalize_states"):
+        parts.append("standardised states")
+    return ", ".join(parts)
+
+
+def load_settings(root: Path) -> dict[tuple[str, str], str]:
+    """(dataset kind, algo) -> :func:`_config_setting` of its jobs (distinct ones joined by
+    " / ", so seeds run with different settings show it)."""
+    found: dict = defaultdict(list)
+    for path in sorted(root.glob("*/config.json")):
+        config = json.loads(path.read_text())
+        kind = dataset_label(config).removeprefix("humanoid-").removesuffix("-v5")
+        setting = _config_setting(config["algo"], config)
+        if setting not in found[(kind, config["algo"])]:
+            found[(kind, config["algo"])].append(setting)
+    return {k: " / ".join(v) for k, v in found.items()}
+
+
+def settings_table(jobs: dict, settings: dict | None = None) -> str:
+    """Per cell: the strength its rows record (e.g. "alpha 1") and the job's other settings
+    (``settings``, from :func:`load_settings`); "-" where nothing ran (or the rows disagree
+    on the strength)."""
     rows = []
     for kind in KINDS:
         row = [kind]
@@ -175,7 +205,9 @@ def settings_table(jobs: dict) -> str:
             rs = jobs.get((kind, algo), [])
             s = _strength(rs, "target" if role == "argmax" else role)
             name = next((r.get("strength_name") for r in rs if "strength_name" in r), None)
-            row.append("-" if s is None else f"{name} {s:g}" if name not in (None, "none") else "")
+            parts = [] if s is None or name in (None, "none") else [f"{name} {s:g}"]
+            parts += [t for t in [(settings or {}).get((kind, algo), "")] if t]
+            row.append("-" if s is None else ", ".join(parts))
         rows.append(row)
     return markdown_table(["dataset", *COLUMNS], rows)
 
@@ -302,7 +334,8 @@ def state_check(root: Path, algo: str) -> str | None:
             configs[path.parent] = c
     labels, returns, notes = [], defaultdict(dict), []
     for i, (job, c) in enumerate(configs.items(), 1):
-        label = f"({i}) {check_label(job, c, algo)}"
+        mine = ", the comparison's job" if job.parent == root else ""  # not one of the checks
+        label = f"({i}) {check_label(job, c, algo)}{mine}"
         labels.append(label)
         rows = read_metrics(job / "metrics.jsonl")
         for r in rows:
@@ -391,7 +424,7 @@ def write_comparison(root: Path) -> list[Path]:
             "## Normalised score, each seed's best evaluation (optimistic)",
             comparison_table(jobs, "best", "normalized_score"),
             "## Settings (the paper's per-dataset Humanoid hyper-parameters)",
-            settings_table(jobs),
+            settings_table(jobs, load_settings(root)),
             "## The paper's finding: TD3BC-MCEP highest on medium and medium-expert",
             finding(jobs),
             what,
