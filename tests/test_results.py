@@ -405,7 +405,7 @@ def test_humanoid_finding_is_provisional_until_every_method_has_run(tmp_path):
            "return_mean": 200.0, "selection": {"method": "argmax"}}  # fmt: skip
     (root / "inference" / "crr0.jsonl").write_text(json.dumps(rec) + "\n")
     text = finding(load_jobs(root))
-    assert "TD3BC-MCEP 60.0 +- 0.0): supported." in text
+    assert "TD3BC-MCEP 60.0 from one seed): supported." in text
 
 
 def test_humanoid_comparison_cautions_about_jobs_without_an_action_bound(tmp_path):

@@ -216,20 +216,23 @@ def finding(jobs: dict) -> str:
     """The paper's Humanoid finding, checked: TD3BC-MCEP highest on medium and medium-expert."""
     lines = []
     for kind in ("medium", "medium-expert"):
-        means = {}
+        means, counts = {}, {}
         for label, (algo, role) in COLUMNS.items():
             if label == "TD3BC-MCEP target":
                 continue  # the paper's figure has TD3BC (its own tuned alpha) instead
             vals = _values(jobs.get((kind, algo), []), role, "last", "normalized_score")
             if vals:
-                means[label] = mean_stderr(vals)
+                means[label], counts[label] = mean_stderr(vals), len(vals)
         if "TD3BC-MCEP" not in means or len(means) < 2:
             lines.append(f"- humanoid-{kind}-v5: not run yet (no verdict).")
             continue
         missing = [k for k in COLUMNS if k not in means and k != "TD3BC-MCEP target"]
         best = max(means, key=lambda k: means[k][0])
         m, se = means["TD3BC-MCEP"]
-        others = ", ".join(f"{k} {v[0]:.1f} +- {v[1]:.1f}" for k, v in means.items())
+        others = ", ".join(  # one seed has no standard error to give
+            f"{k} {v[0]:.1f} " + (f"+- {v[1]:.1f}" if counts[k] > 1 else "from one seed")
+            for k, v in means.items()
+        )
         if best == "TD3BC-MCEP":
             rival = max((k for k in means if k != best), key=lambda k: means[k][0])
             overlap = m - se <= means[rival][0] + means[rival][1]
