@@ -137,8 +137,15 @@ def test_a_second_writer_is_refused_and_the_first_run_is_untouched(hopper_random
     out = tmp_path / "run"
     args = [sys.executable, "-m", "mcep.cli", *map(str, td3bc_args(hopper_random, out, 10**6))]
     log = tmp_path / "first.stderr"
+    # The writer runs with Eigen single-threaded inside XLA, as a one-core mcep task does
+    # (mcep.cores.limit_cores(1)): with the default two-thread Eigen pool, two CI runs of this
+    # test (2 cores, two test workers beside the writer) saw the writer hang in the jitted
+    # policy call of its step-200 evaluation (stack: policy_eval.evaluate_states.act) for 300 s.
+    from mcep.cores import one_thread_flags
+
+    env = {**os.environ, "PYTHONFAULTHANDLER": "1"}
+    env["XLA_FLAGS"] = one_thread_flags(os.environ.get("XLA_FLAGS", ""))
     with log.open("w") as err:
-        env = {**os.environ, "PYTHONFAULTHANDLER": "1"}
         first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=err, env=env)
     try:
         wait_for(out / "checkpoints" / "step_000000200.npz", first, log)
