@@ -114,12 +114,13 @@ def test_the_last_healthy_checkpoint_of_a_diverged_seed_is_kept(hopper_random, t
 # one writer per run directory
 
 
-def wait_for(path: Path, proc: subprocess.Popen, log: Path, timeout: float = 300.0) -> None:
-    """Wait for ``proc`` to write ``path``. If it exits first, or is still without it after
-    ``timeout`` seconds (the file comes in ~10 s here), fail with its stderr; a process still
-    running is sent SIGABRT first, so Python's fault handler adds every thread's stack."""
+def wait_for(folder: Path, proc: subprocess.Popen, log: Path, timeout: float = 300.0) -> None:
+    """Wait for ``proc`` to write a checkpoint into ``folder``. If it exits first, or has
+    written none after ``timeout`` seconds (the first comes in ~10 s here), fail with its
+    stderr; a process still running is sent SIGABRT first, so Python's fault handler adds
+    every thread's stack."""
     t0 = time.time()
-    while not path.exists():
+    while not (folder.is_dir() and any(folder.glob("step_*.npz"))):
         if proc.poll() is None and time.time() - t0 < timeout:
             time.sleep(0.2)
             continue
@@ -128,7 +129,7 @@ def wait_for(path: Path, proc: subprocess.Popen, log: Path, timeout: float = 300
             proc.send_signal(signal.SIGABRT)
             proc.wait(timeout=60)
         raise AssertionError(
-            f"{path} not written after {time.time() - t0:.0f} s; the writer {what}; "
+            f"no checkpoint in {folder} after {time.time() - t0:.0f} s; the writer {what}; "
             f"its stderr:\n{log.read_text(errors='replace')[-20000:]}"
         )
 
@@ -137,18 +138,13 @@ def test_a_second_writer_is_refused_and_the_first_run_is_untouched(hopper_random
     out = tmp_path / "run"
     args = [sys.executable, "-m", "mcep.cli", *map(str, td3bc_args(hopper_random, out, 10**6))]
     log = tmp_path / "first.stderr"
-    # The writer runs with Eigen single-threaded inside XLA, as a one-core mcep task does
-    # (mcep.cores.limit_cores(1)): with the default two-thread Eigen pool, two CI runs of this
-    # test (2 cores, two test workers beside the writer) saw the writer hang in the jitted
-    # policy call of its step-200 evaluation (stack: policy_eval.evaluate_states.act) for 300 s.
-    from mcep.cores import one_thread_flags
-
     env = {**os.environ, "PYTHONFAULTHANDLER": "1"}
-    env["XLA_FLAGS"] = one_thread_flags(os.environ.get("XLA_FLAGS", ""))
     with log.open("w") as err:
         first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=err, env=env)
     try:
-        wait_for(out / "checkpoints" / "step_000000200.npz", first, log)
+        # Any checkpoint: the first (step 200) is pruned (--keep-checkpoints 2) within a second
+        # on a fast machine, and two CI runs polled past it while the writer trained on.
+        wait_for(out / "checkpoints", first, log)
         second = subprocess.run(
             [sys.executable, "-m", "mcep.cli", "train", "--resume", str(out), "--no-progress"],
             capture_output=True,
