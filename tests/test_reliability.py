@@ -120,12 +120,13 @@ def wait_for(folder: Path, proc: subprocess.Popen, log: Path, timeout: float = 3
     stderr; a process still running is sent SIGABRT first, so Python's fault handler adds
     every thread's stack."""
     t0 = time.time()
-    while not (folder.is_dir() and any(folder.glob("step_*.npz"))):
-        if proc.poll() is None and time.time() - t0 < timeout:
+    while not any(folder.glob("step_*.npz")):  # no folder yet: nothing found
+        running = proc.poll() is None
+        if running and time.time() - t0 < timeout:
             time.sleep(0.2)
             continue
-        what = f"exited with {proc.returncode}" if proc.poll() is not None else "still running"
-        if proc.poll() is None:
+        what = "still running" if running else f"exited with {proc.returncode}"
+        if running:
             proc.send_signal(signal.SIGABRT)
             proc.wait(timeout=60)
         raise AssertionError(

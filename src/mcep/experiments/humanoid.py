@@ -121,13 +121,18 @@ def write_dataset_table(datasets: Path) -> list[Path]:
 # the comparison
 
 
+def _kind(config: dict) -> str:
+    """A job's dataset kind ("medium", ...) from its config.json."""
+    return dataset_label(config).removeprefix("humanoid-").removesuffix("-v5")
+
+
 def load_jobs(root: Path) -> dict[tuple[str, str], list[dict]]:
     """(dataset kind, algo) -> every metrics row of those jobs (all seeds), with the CRR jobs'
     argmax evaluations added as rows of policy "argmax"."""
     found: dict = defaultdict(list)
     for job in sorted(root.glob("*/config.json")):
         config = json.loads(job.read_text())
-        kind = dataset_label(config).removeprefix("humanoid-").removesuffix("-v5")
+        kind = _kind(config)
         rows = read_metrics(job.parent / "metrics.jsonl")
         found[(kind, config["algo"])] += rows
         inference = root / "inference" / f"{job.parent.name}.jsonl"
@@ -187,7 +192,7 @@ def load_settings(root: Path) -> dict[tuple[str, str], str]:
     found: dict = defaultdict(list)
     for path in sorted(root.glob("*/config.json")):
         config = json.loads(path.read_text())
-        kind = dataset_label(config).removeprefix("humanoid-").removesuffix("-v5")
+        kind = _kind(config)
         setting = _config_setting(config["algo"], config)
         if setting not in found[(kind, config["algo"])]:
             found[(kind, config["algo"])].append(setting)
@@ -206,7 +211,8 @@ def settings_table(jobs: dict, settings: dict | None = None) -> str:
             s = _strength(rs, "target" if role == "argmax" else role)
             name = next((r.get("strength_name") for r in rs if "strength_name" in r), None)
             parts = [] if s is None or name in (None, "none") else [f"{name} {s:g}"]
-            parts += [t for t in [(settings or {}).get((kind, algo), "")] if t]
+            extra = (settings or {}).get((kind, algo))
+            parts += [extra] if extra else []
             row.append("-" if s is None else ", ".join(parts))
         rows.append(row)
     return markdown_table(["dataset", *COLUMNS], rows)
