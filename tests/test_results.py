@@ -387,15 +387,21 @@ def test_humanoid_state_check_sets_raw_beside_standardised_iql(tmp_path):
 
 
 def test_humanoid_finding_is_provisional_until_every_method_has_run(tmp_path):
-    from mcep.experiments.humanoid import COLUMNS, finding, load_jobs
+    from mcep.experiments.humanoid import COLUMNS, comparison_table, finding, load_jobs
 
     root = tmp_path / "humanoid-v5"
     mcep = [_row(20, 0, "target", 0.5, 30.0, 300.0), _row(20, 0, "evaluation", 3.0, 60.0, 600.0)]
     _job(root, "mcep0", "td3bc-mcep", "medium", mcep)
     _job(root, "td3bc0", "td3bc", "medium", [_row(20, 0, "target", 1.0, 45.0, 450.0)])
+    # one seed: its return alone, as in the normalised tables, and no standard error
+    returns = comparison_table(load_jobs(root), "last", "return_mean")
+    assert "| humanoid-medium-v5 | - | 450 (1) | - | - | - | 300 (1) | 600 (1) |" in returns
     text = finding(load_jobs(root))
     # TD3BC-MCEP (60) is highest of what ran, but three methods are still to come
-    assert "supported so far; not run yet: 10%-BC, CRR, CRR-Argmax, IQL." in text
+    assert (
+        "supported so far (by 15.0 points over TD3BC); not run yet: 10%-BC, CRR, CRR-Argmax, IQL."
+        in text
+    )
     algos = {algo for label, (algo, _) in COLUMNS.items() if label not in ("TD3BC", "TD3BC-MCEP")}
     for algo in sorted(algos):
         rows = [_row(20, 0, "target", 1.0, 10.0, 100.0, "beta")]
@@ -405,7 +411,26 @@ def test_humanoid_finding_is_provisional_until_every_method_has_run(tmp_path):
            "return_mean": 200.0, "selection": {"method": "argmax"}}  # fmt: skip
     (root / "inference" / "crr0.jsonl").write_text(json.dumps(rec) + "\n")
     text = finding(load_jobs(root))
-    assert "TD3BC-MCEP 60.0 from one seed): supported." in text
+    assert "TD3BC-MCEP 60.0 from one seed): supported (by 15.0 points over TD3BC)." in text
+    assert "hardly separates" not in text
+
+
+def test_humanoid_finding_says_when_every_method_is_at_the_experts_level(tmp_path):
+    from mcep.experiments.humanoid import finding, load_jobs
+
+    root = tmp_path / "humanoid-v5"
+    for seed, (e, b) in enumerate([(101.7, 101.4), (101.7, 101.6)]):
+        mcep = [_row(20, seed, "target", 0.5, 99.0, 990.0),
+                _row(20, seed, "evaluation", 3.0, e, 10 * e)]  # fmt: skip
+        _job(root, f"mcep{seed}", "td3bc-mcep", "medium-expert", mcep)
+        rows = [_row(20, seed, "target", 2.0, b, 10 * b)]
+        _job(root, f"td3bc{seed}", "td3bc", "medium-expert", rows)
+    text = finding(load_jobs(root))
+    assert (
+        "TD3BC 101.5 +- 0.1, TD3BC-MCEP 101.7 +- 0.0): supported so far (by 0.2 points over "
+        "TD3BC); every method scores 101.5 or more, near our expert SAC policy (100), so this "
+        "dataset hardly separates them; not run yet:" in text
+    )
 
 
 def test_humanoid_comparison_cautions_about_jobs_without_an_action_bound(tmp_path):

@@ -163,11 +163,7 @@ def comparison_table(jobs: dict, which: str, key: str) -> str:
         row = [f"humanoid-{kind}-v5"]
         for algo, role in COLUMNS.values():
             vals = _values(jobs.get((kind, algo), []), role, which, key)
-            if key == "return_mean" and vals:
-                m, se = mean_stderr(vals)
-                row.append(f"{m:.0f} +- {se:.0f} ({len(vals)})")
-            else:
-                row.append(cell(vals))
+            row.append(cell(vals, 0 if key == "return_mean" else 1))
         rows.append(row)
     return markdown_table(["dataset", *COLUMNS], rows)
 
@@ -218,6 +214,12 @@ def settings_table(jobs: dict, settings: dict | None = None) -> str:
     return markdown_table(["dataset", *COLUMNS], rows)
 
 
+# every method at or above this normalised score is at the expert's level (100: the SAC policy
+# whose return is the reference max, and whose own actions half of medium-expert holds), where
+# a gap between methods says little about their constraints
+CEILING = 95.0
+
+
 def finding(jobs: dict) -> str:
     """The paper's Humanoid finding, checked: TD3BC-MCEP highest on medium and medium-expert."""
     lines = []
@@ -246,8 +248,15 @@ def finding(jobs: dict) -> str:
             verdict = ("supported so far" if missing else "supported") + (
                 f" in the mean, within one standard error of {rival}" if overlap else ""
             )
+            verdict += f" (by {m - means[rival][0]:.1f} points over {rival})"
         else:
             verdict = f"not supported ({best} is highest)"
+        low = min(v[0] for v in means.values())
+        if low >= CEILING:  # a gap up there says little about the constraint
+            verdict += (
+                f"; every method scores {low:.1f} or more, near our expert SAC policy (100), "
+                "so this dataset hardly separates them"
+            )
         if missing:
             verdict += f"; not run yet: {', '.join(missing)}"
         lines.append(f"- humanoid-{kind}-v5 (last evaluation; {others}): {verdict}.")

@@ -238,13 +238,13 @@ def final_step(rows: list[dict]) -> int | None:
     return max(steps) if steps else None
 
 
-def cell(values: list[float]) -> str:
+def cell(values: list[float], digits: int = 1) -> str:
     if not values:
         return "-"
     m, se = mean_stderr(values)
     if len(values) == 1:
-        return f"{m:.1f} (1)"  # one seed: no standard error to give
-    return f"{m:.1f} +- {se:.1f} ({len(values)})"
+        return f"{m:.{digits}f} (1)"  # one seed: no standard error to give
+    return f"{m:.{digits}f} +- {se:.{digits}f} ({len(values)})"
 
 
 def table1(fams: dict, which: str) -> str:
