@@ -619,6 +619,7 @@ def test_committed_tables_and_figures_are_what_the_raw_files_give(tmp_path):
     repo = Path(__file__).resolve().parents[1]
     shutil.copytree(repo / "results", tmp_path / "results")
     shutil.copytree(repo / "configs" / "sweeps", tmp_path / "configs" / "sweeps")
+    shutil.copy(repo / "README.md", tmp_path / "README.md")  # its block of verdicts
     import matplotlib
 
     from mcep.results import FIGURES_MATPLOTLIB
@@ -756,3 +757,47 @@ def test_a_cell_whose_seeds_read_different_dataset_copies_is_marked(tmp_path):
     assert walker.startswith("| walker2d-medium-replay-v5 (2 copies) | 5.0 +- 0.0 (2) |")
     assert "| 50.0 (1) Q bounded |" in walker and "*" not in walker
     assert "*(N copies)* after a dataset" in strengths
+
+
+def test_readme_block_carries_the_verdicts_of_the_claim_pages(tmp_path):
+    from mcep.results import README_BEGIN, README_END, write_readme_summary
+
+    root = tmp_path / "results"
+    (root / "table1-v5").mkdir(parents=True)
+    (root / "table1-v5" / "claims.md").write_text(
+        "# claims\n\nBudget: last evaluation at update 30 (the paper: 1M).\n\n"
+        "## (i) Evaluation beats target\n\n- td3bc-mcep hopper: +1.0: supported\n"
+        "- verdict (td3bc-mcep): supported on 1 of 1\n- verdict (awac-mcep): not supported\n\n"
+        "## (ii) Strengths\n\n- verdict: an interior alpha^e is best on 0 of 1 dataset(s).\n"
+    )
+    (root / "humanoid-v5").mkdir()
+    (root / "humanoid-v5" / "comparison.md").write_text(
+        "# c\n\n## Settings\n\n- a settings row\n\n## The paper's finding: MCEP highest\n\n"
+        "- humanoid-medium-v5 (last evaluation; IQL 43.3): not supported (IQL is highest).\n\n"
+        "Cells: mean.\n\nBudget: 10 episodes per evaluation.\n"
+    )
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# mcep\n\nintro\n\n{README_BEGIN}\nold text\n{README_END}\n\n## Commands\n")
+    assert write_readme_summary(readme, root) == readme
+    text = readme.read_text()
+    assert text.startswith(f"# mcep\n\nintro\n\n{README_BEGIN}\n### What our runs show so far\n")
+    assert text.endswith(f"\n{README_END}\n\n## Commands\n") and "old text" not in text
+    assert "budget: last evaluation at update 30 (the paper: 1M))" in text
+    assert (
+        "- (i) Evaluation beats target: verdict (td3bc-mcep): supported on 1 of 1; "
+        "verdict (awac-mcep): not supported.\n"
+        "- (ii) Strengths: verdict: an interior alpha^e is best on 0 of 1 dataset(s).\n" in text
+    )
+    assert "hopper: +1.0" not in text and "a settings row" not in text
+    assert "**The paper's finding: MCEP highest, on our Humanoid-v5 datasets**" in text
+    assert "budget: 10 episodes per evaluation)" in text
+    assert (
+        "\n- humanoid-medium-v5 (last evaluation; IQL 43.3): not supported (IQL is highest).\n"
+        in text
+    )
+    write_readme_summary(readme, root)
+    assert readme.read_text() == text  # a second run writes the same bytes
+    plain = tmp_path / "other" / "README.md"
+    plain.parent.mkdir()
+    plain.write_text("# no block\n")
+    assert write_readme_summary(plain, root) is None and plain.read_text() == "# no block\n"

@@ -33,6 +33,75 @@ def run_directories(root: Path) -> list[Path]:
     return found
 
 
+# README.md's block between these lines is written by `mcep results`, from the verdicts that
+# the generated claim pages state (a README without them is left alone)
+README_BEGIN = (
+    "<!-- begin: written by `make results` from the pages it links; edit their generators "
+    "(src/mcep/results.py), not this block -->"
+)
+README_END = "<!-- end: written by `make results` -->"
+
+
+def _section(text: str, heading: str) -> list[str]:
+    """The lines under a level-2 heading of a generated page, up to the next one."""
+    lines = text.splitlines()
+    start = lines.index(heading) + 1
+    end = next((i for i in range(start, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return lines[start:end]
+
+
+def readme_summary(root: Path) -> str:
+    """What the paper claims and whether our runs support it so far: the verdict lines of
+    results/table1-v5/claims.md and of results/humanoid-v5/comparison.md, with their budgets."""
+    parts = ["### What our runs show so far", ""]
+    claims = root / "table1-v5" / "claims.md"
+    if claims.is_file():
+        text = claims.read_text()
+        budget = next(ln for ln in text.splitlines() if ln.startswith("Budget:")).rstrip(".")
+        parts += [
+            "**The paper's claims, on our v5 datasets of Hopper, HalfCheetah and Walker2d**"
+            " ([`results/table1-v5/claims.md`](results/table1-v5/claims.md) has the numbers; "
+            f"{budget[0].lower()}{budget[1:]})",
+            "",
+        ]
+        for ln in text.splitlines():
+            if ln.startswith("## ("):
+                lines = _section(text, ln)
+                verdicts = [v[2:].rstrip(".") for v in lines if v.startswith("- verdict")]
+                parts.append(f"- {ln[3:]}: " + "; ".join(verdicts) + ".")
+        parts.append("")
+    comparison = root / "humanoid-v5" / "comparison.md"
+    if comparison.is_file():
+        text = comparison.read_text()
+        heading = next(ln for ln in text.splitlines() if ln.startswith("## The paper's finding"))
+        lines = _section(text, heading)
+        budget = next(ln for ln in lines if ln.startswith("Budget:")).rstrip(".")
+        parts += [
+            f"**{heading[3:]}, on our Humanoid-v5 datasets** ([`results/humanoid-v5/comparison.md`]"
+            f"(results/humanoid-v5/comparison.md); normalised scores, {budget[0].lower()}"
+            f"{budget[1:]})",
+            "",
+            *(ln for ln in lines if ln.startswith("- ")),
+            "",
+        ]
+    return "\n".join(parts).rstrip("\n")
+
+
+def write_readme_summary(readme: Path, root: Path) -> Path | None:
+    """Rewrite README.md's generated block, if it has one."""
+    if not readme.is_file():
+        return None
+    text = readme.read_text()
+    if README_BEGIN not in text or README_END not in text:
+        return None
+    head, rest = text.split(README_BEGIN, 1)
+    _, tail = rest.split(README_END, 1)
+    new = f"{head}{README_BEGIN}\n{readme_summary(root)}\n{README_END}{tail}"
+    if new != text:
+        readme.write_text(new)
+    return readme
+
+
 def regenerate(root: Path) -> list[Path]:
     from mcep.collect.recipes import write_results_table
     from mcep.experiments.bench_tables import write_bench_tables
@@ -60,6 +129,9 @@ def regenerate(root: Path) -> list[Path]:
     progress = write_progress(root, root.resolve().parent / "configs" / "sweeps")
     if progress is not None:
         written.append(progress)
+    readme = write_readme_summary(root.parent / "README.md", root)
+    if readme is not None:
+        written.append(readme)
     return written
 
 
