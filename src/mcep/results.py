@@ -97,8 +97,10 @@ def write_readme_summary(readme: Path, root: Path) -> Path | None:
     head, rest = text.split(README_BEGIN, 1)
     _, tail = rest.split(README_END, 1)
     new = f"{head}{README_BEGIN}\n{readme_summary(root)}\n{README_END}{tail}"
-    if new != text:
-        readme.write_text(new)
+    if new != text:  # whole or not at all: the rest of the file is written by hand
+        from mcep.io_util import atomic_write_bytes
+
+        atomic_write_bytes(readme, lambda f: f.write(new.encode()))
     return readme
 
 
