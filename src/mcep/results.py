@@ -42,12 +42,22 @@ README_BEGIN = (
 README_END = "<!-- end: written by `make results` -->"
 
 
-def _section(text: str, heading: str) -> list[str]:
-    """The lines under a level-2 heading of a generated page, up to the next one."""
-    lines = text.splitlines()
-    start = lines.index(heading) + 1
-    end = next((i for i in range(start, len(lines)) if lines[i].startswith("## ")), len(lines))
-    return lines[start:end]
+def _sections(text: str) -> dict[str, list[str]]:
+    """A generated page's level-2 headings -> the lines under each, up to the next one."""
+    found: dict[str, list[str]] = {}
+    current: list[str] | None = None
+    for line in text.splitlines():
+        if line.startswith("## "):
+            current = found[line] = []
+        elif current is not None:
+            current.append(line)
+    return found
+
+
+def _budget(lines: list[str]) -> str:
+    """A page's "Budget: ..." line as a clause: "budget: ...", without its full stop."""
+    line = next(ln for ln in lines if ln.startswith("Budget:")).rstrip(".")
+    return line[0].lower() + line[1:]
 
 
 def readme_summary(root: Path) -> str:
@@ -57,29 +67,25 @@ def readme_summary(root: Path) -> str:
     claims = root / "table1-v5" / "claims.md"
     if claims.is_file():
         text = claims.read_text()
-        budget = next(ln for ln in text.splitlines() if ln.startswith("Budget:")).rstrip(".")
         parts += [
             "**The paper's claims, on our v5 datasets of Hopper, HalfCheetah and Walker2d**"
             " ([`results/table1-v5/claims.md`](results/table1-v5/claims.md) has the numbers; "
-            f"{budget[0].lower()}{budget[1:]})",
+            f"{_budget(text.splitlines())})",
             "",
         ]
-        for ln in text.splitlines():
-            if ln.startswith("## ("):
-                lines = _section(text, ln)
+        for heading, lines in _sections(text).items():
+            if heading.startswith("## ("):
                 verdicts = [v[2:].rstrip(".") for v in lines if v.startswith("- verdict")]
-                parts.append(f"- {ln[3:]}: " + "; ".join(verdicts) + ".")
+                parts.append(f"- {heading[3:]}: " + "; ".join(verdicts) + ".")
         parts.append("")
     comparison = root / "humanoid-v5" / "comparison.md"
     if comparison.is_file():
-        text = comparison.read_text()
-        heading = next(ln for ln in text.splitlines() if ln.startswith("## The paper's finding"))
-        lines = _section(text, heading)
-        budget = next(ln for ln in lines if ln.startswith("Budget:")).rstrip(".")
+        sections = _sections(comparison.read_text())
+        heading = next(h for h in sections if h.startswith("## The paper's finding"))
+        lines = sections[heading]
         parts += [
             f"**{heading[3:]}, on our Humanoid-v5 datasets** ([`results/humanoid-v5/comparison.md`]"
-            f"(results/humanoid-v5/comparison.md); normalised scores, {budget[0].lower()}"
-            f"{budget[1:]})",
+            f"(results/humanoid-v5/comparison.md); normalised scores, {_budget(lines)})",
             "",
             *(ln for ln in lines if ln.startswith("- ")),
             "",
