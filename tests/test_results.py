@@ -433,6 +433,41 @@ def test_humanoid_finding_says_when_every_method_is_at_the_experts_level(tmp_pat
     )
 
 
+def test_humanoid_comparison_names_diverged_seeds(tmp_path):
+    from mcep.experiments.humanoid import finding, load_jobs, write_comparison
+
+    root = tmp_path / "humanoid-v5"
+    stop = {"step": 15, "seed": 1, "event": "diverged", "reason": "|q_mean| 9e+03 too big"}
+    healthy = [_row(20, 0, "target", 0.5, 30.0, 300.0), _row(20, 0, "evaluation", 3.0, 60.0, 600.0)]
+    early = [_row(10, 1, "target", 0.5, 5.0, 50.0), _row(10, 1, "evaluation", 3.0, 7.0, 70.0)]
+    _job(root, "mcep0", "td3bc-mcep", "medium", healthy)
+    _job(root, "mcep1", "td3bc-mcep", "medium", [*early, stop])
+    _job(root, "td3bc0", "td3bc", "medium", [_row(20, 0, "target", 1.0, 45.0, 450.0)])
+    _job(root, "replay1", "td3bc-mcep", "medium-replay", [*early, stop])
+    write_comparison(root)
+    text = (root / "comparison.md").read_text()
+    # a partly diverged cell: the healthy seed's score and the count; a wholly diverged one says so
+    assert "| humanoid-medium-v5 | - | 45.0 (1) | - | - | - | 30.0 (1); diverged (1) | " in text
+    assert "| humanoid-medium-replay-v5 | - | - | - | - | - | diverged (1) | diverged (1) |" in text
+    assert (
+        "- humanoid-medium-v5, TD3BC-MCEP: 1 of 2 seeds diverged: seed 1 at update 15 "
+        "(|q_mean| 9e+03 too big)." in text
+    )
+    assert "- humanoid-medium-replay-v5, TD3BC-MCEP: 1 of 1 seeds diverged: seed 1" in text
+    assert "TD3BC-MCEP 60.0 from one seed (1 of 2 seeds diverged)): supported so far" in text
+    assert "diverged: TD3BC-MCEP on 1 of 1 seeds (left out of every mean)." in text
+    # the budget counts healthy seeds only: their last update (20, not the stopped 10)
+    assert (
+        "last evaluation at update 20 (the paper: 1M); seeds per cell: 1 (the paper: 5), " in text
+    )
+    assert "and 2 diverged seeds left out;" in text
+    # TD3BC-MCEP lost on every seed of a dataset: the finding fails there, it is not "not run"
+    (root / "mcep0").rename(tmp_path / "aside")
+    assert "- humanoid-medium-v5: not supported (TD3BC-MCEP diverged on every seed, 1 of 1)." in (
+        finding(load_jobs(root))
+    )
+
+
 def test_humanoid_comparison_cautions_about_jobs_without_an_action_bound(tmp_path):
     from mcep.experiments.humanoid import write_comparison
 

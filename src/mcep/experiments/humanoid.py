@@ -153,8 +153,32 @@ def _strength(rows: list[dict], role: str) -> float | None:
 
 
 def _values(rows: list[dict], role: str, which: str, key: str) -> list[float]:
+    """Per healthy seed, the last (or best) ``key`` of one policy (diverged seeds left out)."""
     s = _strength(rows, role)
     return [] if s is None else scores(rows, role, s, which, key)
+
+
+# an algorithm's name in the text (the column of its deployed policy)
+ALGO_LABEL = {"bc-10": "10%-BC", "td3bc": "TD3BC", "crr": "CRR", "iql": "IQL",
+              "td3bc-mcep": "TD3BC-MCEP"}  # fmt: skip
+DIVERGED_NOTE = (
+    '"diverged (N)", after or instead of a cell: the divergence guard stopped N seeds of the '
+    "cell's jobs (their |mean Q| "
+    "went past what the data's returns allow); those seeds are left out of every mean, and "
+    "the section Diverged seeds names them."
+)
+
+
+def _cell(rows: list[dict], role: str, which: str, key: str) -> str:
+    """A comparison cell: the healthy seeds' mean +- s.e. and, where the divergence guard
+    stopped seeds, "diverged (N)" (alone when no seed is left)."""
+    vals = _values(rows, role, which, key)
+    gone = len(diverged_seeds(rows))
+    if not gone:
+        return cell(vals, 0 if key == "return_mean" else 1)
+    if not vals:
+        return f"diverged ({gone})"
+    return f"{cell(vals, 0 if key == 'return_mean' else 1)}; diverged ({gone})"
 
 
 def comparison_table(jobs: dict, which: str, key: str) -> str:
@@ -162,10 +186,33 @@ def comparison_table(jobs: dict, which: str, key: str) -> str:
     for kind in KINDS:
         row = [f"humanoid-{kind}-v5"]
         for algo, role in COLUMNS.values():
-            vals = _values(jobs.get((kind, algo), []), role, which, key)
-            row.append(cell(vals, 0 if key == "return_mean" else 1))
+            row.append(_cell(jobs.get((kind, algo), []), role, which, key))
         rows.append(row)
     return markdown_table(["dataset", *COLUMNS], rows)
+
+
+def _seed_count(rows: list[dict]) -> int:
+    """How many seeds a cell's jobs ran (healthy and diverged)."""
+    return len({r["seed"] for r in rows if "policy" in r or r.get("event") == "diverged"})
+
+
+def diverged_section(jobs: dict) -> str:
+    """Every seed the divergence guard stopped: dataset, algorithm, update and reason."""
+    lines = []
+    for kind in KINDS:
+        for algo, label in ALGO_LABEL.items():
+            rows = jobs.get((kind, algo), [])
+            gone = diverged_seeds(rows)
+            if gone:
+                what = "; ".join(
+                    f"seed {s} at update {r['step']} ({r['reason']})"
+                    for s, r in sorted(gone.items())
+                )
+                lines.append(
+                    f"- humanoid-{kind}-v5, {label}: {len(gone)} of {_seed_count(rows)} seeds "
+                    f"diverged: {what}."
+                )
+    return "\n".join(lines) if lines else "No seed diverged."
 
 
 def _config_setting(algo: str, config: dict) -> str:
@@ -224,21 +271,34 @@ def finding(jobs: dict) -> str:
     """The paper's Humanoid finding, checked: TD3BC-MCEP highest on medium and medium-expert."""
     lines = []
     for kind in ("medium", "medium-expert"):
-        means, counts = {}, {}
+        means, counts, gone = {}, {}, {}
         for label, (algo, role) in COLUMNS.items():
             if label == "TD3BC-MCEP target":
                 continue  # the paper's figure has TD3BC (its own tuned alpha) instead
-            vals = _values(jobs.get((kind, algo), []), role, "last", "normalized_score")
+            rows = jobs.get((kind, algo), [])
+            vals = _values(rows, role, "last", "normalized_score")
             if vals:
                 means[label], counts[label] = mean_stderr(vals), len(vals)
+            if diverged_seeds(rows):
+                gone[label] = (len(diverged_seeds(rows)), _seed_count(rows))
+        lost = [k for k in gone if k not in means]  # every seed diverged
+        missing = [k for k in COLUMNS if k not in means and k not in lost]
+        missing.remove("TD3BC-MCEP target")
+        if "TD3BC-MCEP" in lost and means:
+            lines.append(
+                f"- humanoid-{kind}-v5: not supported (TD3BC-MCEP diverged on every seed, "
+                f"{gone['TD3BC-MCEP'][0]} of {gone['TD3BC-MCEP'][1]})."
+            )
+            continue
         if "TD3BC-MCEP" not in means or len(means) < 2:
             lines.append(f"- humanoid-{kind}-v5: not run yet (no verdict).")
             continue
-        missing = [k for k in COLUMNS if k not in means and k != "TD3BC-MCEP target"]
         best = max(means, key=lambda k: means[k][0])
         m, se = means["TD3BC-MCEP"]
         others = ", ".join(  # one seed has no standard error to give
-            f"{k} {v[0]:.1f} " + (f"+- {v[1]:.1f}" if counts[k] > 1 else "from one seed")
+            f"{k} {v[0]:.1f} "
+            + (f"+- {v[1]:.1f}" if counts[k] > 1 else "from one seed")
+            + (f" ({gone[k][0]} of {gone[k][1]} seeds diverged)" if k in gone else "")
             for k, v in means.items()
         )
         if best == "TD3BC-MCEP":
@@ -257,9 +317,23 @@ def finding(jobs: dict) -> str:
                 f"; every method scores {low:.1f} or more, near our expert SAC policy (100), "
                 "so this dataset hardly separates them"
             )
+        if lost:
+            verdict += f"; diverged on every seed: {', '.join(lost)}"
         if missing:
             verdict += f"; not run yet: {', '.join(missing)}"
         lines.append(f"- humanoid-{kind}-v5 (last evaluation; {others}): {verdict}.")
+    # medium-replay is not part of the finding, but its divergences are worth a line
+    found = []
+    for algo, label in ALGO_LABEL.items():
+        rows = jobs.get(("medium-replay", algo), [])
+        if diverged_seeds(rows):
+            found.append(f"{label} on {len(diverged_seeds(rows))} of {_seed_count(rows)} seeds")
+    if found:
+        lines.append(
+            "- humanoid-medium-replay-v5 (not part of the paper's finding): diverged: "
+            + ", ".join(found)
+            + " (left out of every mean)."
+        )
     return "\n".join(lines)
 
 
@@ -269,27 +343,43 @@ def plot_curves(jobs: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    curves = [label for label, (_, role) in COLUMNS.items() if role != "argmax"]
+    colors = {label: f"C{i}" for i, label in enumerate(curves)}  # one colour per column
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     for ax, kind in zip(axes, KINDS, strict=True):
-        for label, (algo, role) in COLUMNS.items():
-            if role == "argmax":
-                continue  # one point per seed at the end, not a curve
+        stopped = []  # the columns whose every seed diverged, named in the panel
+        for label in curves:
+            algo, role = COLUMNS[label]
             rows = jobs.get((kind, algo), [])
-            gone = diverged_seeds(rows)
+            gone, color = diverged_seeds(rows), colors[label]
+            for seed in sorted(gone):  # a thin dotted curve up to the guard's stop, then an x
+                seq = sorted(
+                    (r for r in rows if r.get("policy") == role and r["seed"] == seed),
+                    key=lambda r: r["step"],
+                )
+                if seq:
+                    x, y = [r["step"] for r in seq], [r["return_mean"] for r in seq]
+                    ax.plot(x, y, ":", lw=0.8, color=color)
+                    ax.plot(x[-1], y[-1], "x", color=color, ms=7)
             mine = [r for r in rows if r.get("policy") == role and r["seed"] not in gone]
             steps = sorted({r["step"] for r in mine})
             if not steps:
+                if gone:
+                    stopped.append((label, len(gone)))
                 continue
             stats = [mean_stderr([r["return_mean"] for r in mine if r["step"] == t]) for t in steps]
             m = np.array([a for a, _ in stats])
             se = np.array([b for _, b in stats])
             ls = "--" if label == "TD3BC-MCEP target" else "-"
-            (line,) = ax.plot(steps, m, ls=ls, label=label)
-            ax.fill_between(steps, m - se, m + se, color=line.get_color(), alpha=0.15)
+            ax.plot(steps, m, ls=ls, label=label, color=color)
+            ax.fill_between(steps, m - se, m + se, color=color, alpha=0.15)
+        for i, (label, n) in enumerate(stopped):
+            ax.text(0.98, 0.97 - 0.07 * i, f"{label}: diverged ({n})", transform=ax.transAxes,
+                    ha="right", va="top", fontsize=7, color=colors[label])  # fmt: skip
         ax.set_title(f"humanoid-{kind}-v5", fontsize=10)
         ax.set_xlabel("updates")
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("return (mean +- s.e. over seeds)")
+    axes[0].set_ylabel("return (mean +- s.e. over healthy seeds;\ndotted, x: a diverged seed)")
     first_legend(axes, fontsize=7)
     mark_empty(axes)
     fig.tight_layout()
@@ -403,8 +493,13 @@ def unscaled_jobs(root: Path) -> list[Path]:
 
 def write_comparison(root: Path) -> list[Path]:
     jobs = load_jobs(root)
-    steps = sorted({final_step(r) for r in jobs.values()} - {None})
-    seeds = {k: len({r["seed"] for r in v if "policy" in r}) for k, v in jobs.items()}
+    healthy = {  # the rows of the seeds the divergence guard did not stop
+        k: [r for r in v if "policy" in r and r["seed"] not in diverged_seeds(v)]
+        for k, v in jobs.items()
+    }
+    steps = sorted({final_step(r) for r in healthy.values()} - {None})
+    seeds = {k: n for k, v in healthy.items() if (n := len({r["seed"] for r in v}))}
+    stopped = sum(len(diverged_seeds(v)) for v in jobs.values())
     every = [r for rows in jobs.values() for r in rows]
     sources = reference_sources(every)
     refs = "Humanoid-v5 and its own reference scores (random and our expert SAC policy)"
@@ -412,13 +507,15 @@ def write_comparison(root: Path) -> list[Path]:
         refs = "Humanoid-v5; reference scores: " + "; ".join(sources)
     budget = (
         f"Budget: last evaluation at {steps_phrase(steps)} (the paper: 1M); seeds per cell: "
-        f"{span_phrase(seeds.values())} (the paper: 5); "
-        f"{episodes_phrase(every)}; {refs}, not comparable to the paper's Humanoid-v2 numbers "
+        f"{span_phrase(seeds.values())} (the paper: 5)"
+        + (f", and {stopped} diverged seeds left out; " if stopped else "; ")
+        + f"{episodes_phrase(every)}; {refs}, not comparable to the paper's Humanoid-v2 numbers "
         "except in direction. CRR-Argmax: `mcep evaluate --select argmax` (50 candidates drawn "
         "from the CRR policy) on the final checkpoint."
     )
     what = (
         "Cells: mean +- standard error over seeds (their number in brackets; one seed: no error)."
+        + (f" {DIVERGED_NOTE}" if stopped else "")
     )
     unbounded = unscaled_jobs(root)
     caution = (
@@ -443,6 +540,8 @@ def write_comparison(root: Path) -> list[Path]:
             comparison_table(jobs, "best", "normalized_score"),
             "## Settings (the paper's per-dataset Humanoid hyper-parameters)",
             settings_table(jobs, load_settings(root)),
+            "## Diverged seeds",
+            diverged_section(jobs),
             "## The paper's finding: TD3BC-MCEP highest on medium and medium-expert",
             finding(jobs),
             what,
