@@ -257,6 +257,9 @@ def test_crr_policy_loss_matches_hand_computation(cql_state, beta, head):
     loss, info = algo.policy_loss(state.actor, state, batch, key, beta)
     assert float(loss) == pytest.approx(expected, rel=1e-4)
     assert float(info["weight_mean"]) == pytest.approx(w.mean(), rel=1e-4)
+    # the head's scale, watched in metrics.jsonl: medians over the batch's states and dims
+    assert float(info["head_mean_abs"]) == pytest.approx(np.median(np.abs(mean)), rel=1e-5)
+    assert float(info["head_std"]) == pytest.approx(np.median(np.exp(log_std)), rel=1e-5)
     if beta < 1:
         assert (w == 20.0).any()
 

@@ -6,7 +6,9 @@ The same runs in today's form: ``mcep train NAME`` with that algorithm's own fla
 Re-recorded since, each after a change meant to move its numbers to rounding only and held to
 the formulation it replaced by its own test: ``dql-mcep`` (issue 16's faster DQL; its losses,
 gradients and actions against the old formulation's: tests/test_dql.py; the old and new rows
-differ by at most 3.4e-6 relative).
+differ by at most 3.4e-6 relative). Fields logged since a recording (CRR's head_mean_abs
+and head_std) are left out of the comparison (:func:`recorded_fields`); every recorded field
+is still held to it.
 
 Bit for bit holds on one kind of CPU (``mcep.cores.cpu_kind``): XLA, numpy and MuJoCo round
 otherwise on another vector ISA. The rows above were recorded on the project's first machines
@@ -64,6 +66,25 @@ def rows_agree(got: list[str], want: list[str], rtol: float) -> str | None:
     return None
 
 
+def recorded_fields(rows: list[str], recorded: list[str]) -> list[str]:
+    """Each row with only the fields of its recorded row: a field logged since the recording
+    (CRR's head_mean_abs and head_std) is a new diagnostic, not a changed number, and every
+    recorded field must still match. A row with no new field is left as written."""
+    out = []
+    for got, want in zip(rows, recorded, strict=False):
+        g, w = json.loads(got), json.loads(want)
+        out.append(got if g.keys() <= w.keys() else json.dumps({k: g[k] for k in g if k in w}))
+    return out + rows[len(recorded) :]
+
+
+def test_recorded_fields_drop_new_fields_only():
+    want = '{"step": 20, "actor_loss": 1.5}'
+    assert recorded_fields(['{"step": 20, "actor_loss": 1.5, "head_std": 0.3}'], [want]) == [want]
+    # a changed recorded number still shows; a lost field is not filled in
+    assert recorded_fields(['{"step": 20, "actor_loss": 1.6, "x": 1}'], [want]) != [want]
+    assert recorded_fields(['{"step": 20}'], [want]) == ['{"step": 20}']
+
+
 def test_rows_agree_catches_a_changed_number():
     row = '{"step": 20, "seed": 0, "critic_loss": 57.5606, "eval": [1.0, 2.0]}'
     assert rows_agree([row], [row.replace("57.5606", "57.5607")], RTOL) is None
@@ -82,12 +103,14 @@ def test_rows_equal_the_recorded_ones(name, hopper_random, tmp_path, capsys):
     assert main([*argv, "--out", str(out)]) == 0, capsys.readouterr().err
     header, *expected = (GOLDEN / f"{name}.jsonl").read_text().splitlines()
     assert recorded_name(json.loads(header)) == name
-    rows = (out / "metrics.jsonl").read_text().splitlines()
+    written = (out / "metrics.jsonl").read_text().splitlines()
+    rows = recorded_fields(written, expected)
     here = GOLDEN / "cpu" / cpu_kind() / f"{name}.jsonl"
     if rows != expected and here.is_file():
         kind_header, *kind_rows = here.read_text().splitlines()
         assert recorded_name(json.loads(kind_header)) == name
-        assert rows == kind_rows  # this CPU kind's own recording, byte for byte
+        # this CPU kind's own recording, byte for byte
+        assert recorded_fields(written, kind_rows) == kind_rows
     elif rows != expected:
         # a kind with no rows of its own: the first rows, to rounding
         assert rows_agree(rows, expected, RTOL) is None, rows_agree(rows, expected, RTOL)

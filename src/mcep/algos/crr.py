@@ -136,7 +136,13 @@ def make_crr(cfg: CRRConfig) -> Algorithm:
         adv = advantage(mean, log_std, state.critic, batch, key, q_data)
         w = advantage_weights(adv, strength, cfg.max_weight)  # CRR eq. 3, f = exp
         loss = -(w * policy.log_prob(mean, log_std, batch.actions)).mean()
-        return loss, {"actor_loss": loss, "weight_mean": w.mean()}
+        # the head's scale on the batch, watched: a tanh-Gaussian whose pre-tanh mean and std
+        # run off to thousands deploys max_action * tanh(mean) at the bound in every dimension
+        head = {
+            "head_mean_abs": jnp.median(jnp.abs(mean)),
+            "head_std": jnp.median(jnp.exp(log_std)),
+        }
+        return loss, {"actor_loss": loss, "weight_mean": w.mean(), **head}
 
     def update(state: CRRState, batch: Batch, key: jax.Array, step: jax.Array):
         k_critic, k_actor = jax.random.split(key)
@@ -156,6 +162,8 @@ def make_crr(cfg: CRRConfig) -> Algorithm:
             **info,
             "actor_loss": pinfo["actor_loss"],
             "weight_mean": pinfo["weight_mean"],
+            "head_mean_abs": pinfo["head_mean_abs"],
+            "head_std": pinfo["head_std"],
         }
 
     return Algorithm(
