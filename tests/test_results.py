@@ -368,8 +368,9 @@ def test_humanoid_state_check_sets_raw_beside_standardised_iql(tmp_path):
                60.0, "beta")])  # fmt: skip
     # a later check: bounded actions (run.json), Acme's head, standardised states, beta 1e6
     later = {**crr, "policy_head": "acme", "normalize_states": True, "beta_target": 1e6}
+    head = {"step": 10, "seed": 0, "actor_loss": 2.0, "head_mean_abs": 11.56, "head_std": 48.7}
     _write_job(root / "checks" / "crr-states" / "x", later, [_row(10, 0, "target", 1e6,
-                     -0.5, 70.0, "beta")])  # fmt: skip
+                     -0.5, 70.0, "beta"), head])  # fmt: skip
     (root / "checks" / "crr-states" / "x" / "run.json").write_text('{"action_bound": 0.4}')
     crr_page = root / "checks" / "crr-raw-states.md"
     assert crr_page in write_comparison(root)
@@ -380,6 +381,11 @@ def test_humanoid_state_check_sets_raw_beside_standardised_iql(tmp_path):
         "acme head, actions in +-0.4, beta 1e+06 |" in crr_text
     )
     assert "| 10 | 60 (-1.0) | 70 (-0.5) |" in crr_text and "900" not in crr_text
+    # the head's scale, for the run that logs it only
+    assert "| update | (2) standardised states, acme head, actions in +-0.4, beta 1e+06 |\n" in (
+        crr_text
+    )
+    assert "| 10 | 11.6 / 48.7 |" in crr_text
     assert "seed 0, beta 1, 30 updates asked, last logged update 10" in crr_text
     # no check committed: no page
     (root / "checks" / "iql-states" / "raw" / "config.json").unlink()

@@ -440,7 +440,7 @@ def state_check(root: Path, algo: str) -> str | None:
         c = json.loads(path.read_text())
         if c["algo"] == algo and (c["dataset"], tuple(c["seeds"])) in wanted:
             configs[path.parent] = c
-    labels, returns, notes = [], defaultdict(dict), []
+    labels, returns, notes, heads = [], defaultdict(dict), [], defaultdict(dict)
     for i, (job, c) in enumerate(configs.items(), 1):
         mine = ", the comparison's job" if job.parent == root else ""  # not one of the checks
         label = f"({i}) {check_label(job, c, algo)}{mine}"
@@ -449,6 +449,8 @@ def state_check(root: Path, algo: str) -> str | None:
         for r in rows:
             if r.get("policy") == "target" and "return_mean" in r:
                 returns[r["step"]][label] = f"{r['return_mean']:.0f} ({r['normalized_score']:.1f})"
+            if "head_std" in r:  # CRR's policy head, logged since 2d0e908
+                heads[r["step"]][label] = f"{r['head_mean_abs']:.3g} / {r['head_std']:.3g}"
         setting = "".join(
             f", {key} {c[key]:g}" for key in ("expectile", "beta_target") if key in c
         ).replace("beta_target", "beta")
@@ -458,15 +460,26 @@ def state_check(root: Path, algo: str) -> str | None:
             f"logged update {max((r['step'] for r in rows), default=0)}"
         )
     table = [[str(step), *(returns[step].get(k, "") for k in labels)] for step in sorted(returns)]
-    text = "\n\n".join(
-        [
-            f"# {title}",
-            why + " Cells: the target policy's mean return over the evaluation's episodes "
-            "(normalised score in brackets), by update.",
-            markdown_table(["update", *labels], table),
-            "\n".join(f"- {n}" for n in notes),
+    parts = [
+        f"# {title}",
+        why + " Cells: the target policy's mean return over the evaluation's episodes "
+        "(normalised score in brackets), by update.",
+        markdown_table(["update", *labels], table),
+    ]
+    if heads:  # at the evaluations' updates, for the runs that log their head
+        logged = [k for k in labels if any(k in v for v in heads.values())]
+        steps = [t for t in sorted(returns) if t in heads]
+        parts += [
+            "The policy head, for the runs that log it: the pre-tanh mean's |value| / its std, "
+            "each a median over a batch's states and dimensions, averaged over the logging "
+            "window that ends at the evaluation (deployed: max_action * tanh(mean), at the "
+            "bound once |mean| is past about 3).",
+            markdown_table(
+                ["update", *logged],
+                [[str(t), *(heads[t].get(k, "") for k in logged)] for t in steps],
+            ),
         ]
-    )
+    text = "\n\n".join([*parts, "\n".join(f"- {n}" for n in notes)])
     return text + "\n"
 
 
