@@ -135,6 +135,34 @@ def wait_for(folder: Path, proc: subprocess.Popen, log: Path, timeout: float = 3
         )
 
 
+def test_a_saturated_policy_head_is_named_once_per_seed():
+    from mcep.train import HEAD_SATURATED, saturated_heads
+
+    warned: set[int] = set()
+    rows = [{"step": 1000, "seed": 0, "head_mean_abs": 0.7},
+            {"step": 1000, "seed": 1, "head_mean_abs": HEAD_SATURATED + 1.1}]  # fmt: skip
+    (first,) = saturated_heads(rows, warned)
+    assert first.startswith("seed 1: the target policy's pre-tanh mean reached |11.1|")
+    assert "by step 1000" in first and "--normalize-states" in first
+    later = [{**rows[1], "step": 2000}, {"step": 2000, "seed": 0, "critic_loss": 1.0}]
+    assert saturated_heads(later, warned) == []  # seed 1 once; a row without the head: nothing
+    assert warned == {1}
+
+
+def test_train_warns_of_a_saturated_head(hopper_random, tmp_path, capsys, monkeypatch):
+    import mcep.train
+
+    monkeypatch.setattr(mcep.train, "HEAD_SATURATED", -1.0)  # any logged head counts
+    args = ["train", "crr", "--dataset", hopper_random, "--steps", 40, "--log-every", 20,
+            "--eval-every", 40, "--out", tmp_path / "crr", "--seeds", 0, 1, *TINY]  # fmt: skip
+    code, _, err = run_cli(args, capsys)
+    assert code == 0, err
+    lines = [ln for ln in err.splitlines() if "pre-tanh mean reached" in ln]
+    assert [ln.split(": ")[3] for ln in lines] == ["seed 0", "seed 1"]  # once each, not per row
+    rows = strict_rows(tmp_path / "crr" / "metrics.jsonl")
+    assert all(r["head_std"] > 0 for r in rows if "critic_loss" in r)
+
+
 def test_a_second_writer_is_refused_and_the_first_run_is_untouched(hopper_random, tmp_path):
     out = tmp_path / "run"
     args = [sys.executable, "-m", "mcep.cli", *map(str, td3bc_args(hopper_random, out, 10**6))]

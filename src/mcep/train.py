@@ -293,6 +293,29 @@ class DivergenceGuard:
         return f"{out}: diverged: {'; '.join(parts)}; {tail}"
 
 
+# A tanh-Gaussian whose pre-tanh mean is past this (median |mean| over a batch) deploys at the
+# action bound in most dimensions, further out than any data action asks (tanh(10) is within
+# 5e-9 of 1; Acme's likelihood scores an action beyond atanh(0.999) ~ 3.8 by its tail mass).
+HEAD_SATURATED = 10.0
+
+
+def saturated_heads(rows: list[dict], warned: set[int]) -> list[str]:
+    """One warning per seed, the first time its logged ``head_mean_abs`` passes
+    :data:`HEAD_SATURATED` (``warned``: the seeds already warned of, updated)."""
+    found = []
+    for r in rows:
+        seed, head = r.get("seed"), r.get("head_mean_abs")
+        if head is None or seed in warned or not head > HEAD_SATURATED:
+            continue
+        warned.add(seed)
+        found.append(
+            f"seed {seed}: the target policy's pre-tanh mean reached |{head:.3g}| (median over "
+            f"a batch) by step {r['step']}: its deployed actions sit at the action bound; on "
+            "observations of very different scales, --normalize-states keeps the head in range"
+        )
+    return found
+
+
 def load_resume_point(run: Run, states):
     """(step, states, checkpoint meta) of the newest checkpoint that loads. A damaged one (cut
     short, corrupt) is renamed ``*.npz.damaged`` with a warning and the one before it is used;
@@ -440,6 +463,7 @@ def _train_loop(run: Run, log, states, window, guard, start: int, progress: bool
         desc=agent.name,
     )
     postfix: dict[str, str] = {}
+    saturated: set[int] = set()  # seeds warned of a saturated policy head
     prev = start
     last_saved = start or None  # the newest checkpoint on disk (resumed from it, or none yet)
     for boundary in schedule(start, opts.steps, opts.log_every, opts.eval_every):
@@ -452,7 +476,10 @@ def _train_loop(run: Run, log, states, window, guard, start: int, progress: bool
         due = np.asarray(agent.base.policy_update_due(np.arange(prev, boundary)), bool)
         window.add(metrics, length, due)
         if boundary % opts.log_every == 0 or boundary == opts.steps:
-            log.write(guard.healthy_rows(window.rows(boundary, run.seeds)))
+            rows = guard.healthy_rows(window.rows(boundary, run.seeds))
+            log.write(rows)
+            for warning in saturated_heads(rows, saturated):
+                print(f"mcep: warning: {opts.out}: {warning}", file=sys.stderr)
             if boundary % opts.log_every == 0:
                 window.clear()
         bar.update(length)
