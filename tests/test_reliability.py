@@ -135,6 +135,15 @@ def wait_for(folder: Path, proc: subprocess.Popen, log: Path, timeout: float = 3
         )
 
 
+def test_a_diverged_q_reads_above_its_bound():
+    from mcep.train import exceeds_phrase
+
+    assert exceeds_phrase(20.24, 18.0) == "|q_mean| 20.2 exceeds the bound 18"
+    # close to the bound: the digits it takes to tell them apart, not "6.96e+03 ... 6.96e+03"
+    assert exceeds_phrase(6962.4, 6961.1) == "|q_mean| 6962 exceeds the bound 6961"
+    assert exceeds_phrase(6960.04, 6960.01) == "|q_mean| 6960.04 exceeds the bound 6960.01"
+
+
 def test_a_saturated_policy_head_is_named_once_per_seed():
     from mcep.train import HEAD_SATURATED, saturated_heads
 

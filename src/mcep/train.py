@@ -233,6 +233,16 @@ class Diverged(UserError):
     exit_code = 3
 
 
+def exceeds_phrase(q: float, bound: float) -> str:
+    """ "|q_mean| Q exceeds the bound B", each to 3 significant digits, or to as many more as
+    it takes for Q and B to read differently (7.1e+03 and 6.96e+03, but 6962 and 6961)."""
+    for digits in range(3, 10):
+        a, b = f"{q:.{digits}g}", f"{bound:.{digits}g}"
+        if a != b:
+            break
+    return f"|q_mean| {a} exceeds the bound {b}"
+
+
 class DivergenceGuard:
     """Marks a seed *diverged* when, in a chunk's per-step metrics, any value is not finite or
     the critic's mean Q leaves [-q_bound, q_bound] (q_bound 0: no bound).
@@ -263,7 +273,7 @@ class DivergenceGuard:
                     bad = np.abs(values[:, 0]) > self.q_bound
                     if bad.any():
                         q = values[int(np.argmax(bad)), 0]
-                        why = f"|q_mean| {abs(q):.3g} exceeds the bound {self.q_bound:.3g}"
+                        why = exceeds_phrase(abs(q), self.q_bound)
                 if bad.any() and (first is None or int(np.argmax(bad)) < first[0]):
                     first = (int(np.argmax(bad)), why)
             if first is not None:
