@@ -114,6 +114,9 @@ def test_target_policy_loss_matches_hand_computation(algo_state, lmbda):
     loss, info = algo.policy_loss(state.actor, state, batch, key, lmbda)
     assert float(loss) == pytest.approx(expected, rel=1e-4)
     assert float(info["weight_mean"]) == pytest.approx(w.mean(), rel=1e-4)
+    # the head's scale, logged: medians over the batch's states and dimensions
+    assert float(info["head_mean_abs"]) == pytest.approx(np.median(np.abs(mean)), rel=1e-5)
+    assert float(info["head_std"]) == pytest.approx(np.median(np.exp(log_std)), rel=1e-5)
     if lmbda < 1:
         assert (w == 1000.0).any()
 

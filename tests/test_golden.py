@@ -6,9 +6,9 @@ The same runs in today's form: ``mcep train NAME`` with that algorithm's own fla
 Re-recorded since, each after a change meant to move its numbers to rounding only and held to
 the formulation it replaced by its own test: ``dql-mcep`` (issue 16's faster DQL; its losses,
 gradients and actions against the old formulation's: tests/test_dql.py; the old and new rows
-differ by at most 3.4e-6 relative). Fields logged since a recording (CRR's head_mean_abs
-and head_std) are left out of the comparison (:func:`recorded_fields`); every recorded field
-is still held to it.
+differ by at most 3.4e-6 relative). Fields logged since a recording (AWAC's and CRR's
+head_mean_abs and head_std) are left out of the comparison (:func:`recorded_fields`); every
+recorded field is still held to it.
 
 Bit for bit holds on one kind of CPU (``mcep.cores.cpu_kind``): XLA, numpy and MuJoCo round
 otherwise on another vector ISA. The rows above were recorded on the project's first machines
@@ -68,8 +68,8 @@ def rows_agree(got: list[str], want: list[str], rtol: float) -> str | None:
 
 def recorded_fields(rows: list[str], recorded: list[str]) -> list[str]:
     """Each row with only the fields of its recorded row: a field logged since the recording
-    (CRR's head_mean_abs and head_std) is a new diagnostic, not a changed number, and every
-    recorded field must still match. A row with no new field is left as written."""
+    (AWAC's and CRR's head_mean_abs and head_std) is a new diagnostic, not a changed number,
+    and every recorded field must still match. A row with no new field is left as written."""
     out = []
     for got, want in zip(rows, recorded, strict=False):
         g, w = json.loads(got), json.loads(want)

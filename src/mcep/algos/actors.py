@@ -85,6 +85,13 @@ def deterministic_actor(hidden: Sequence[int]) -> BoundActor:
     return BoundActor(lambda spec: DeterministicActor(spec.act_dim, hidden, spec.max_action))
 
 
+def head_scale(mean: jax.Array, log_std: jax.Array) -> dict[str, jax.Array]:
+    """A tanh-Gaussian head's scale on a batch, for metrics.jsonl: the medians over states and
+    dimensions of the pre-tanh |mean| and std. A head whose mean runs off to the tens deploys
+    max_action * tanh(mean) at the bound (mcep.train.HEAD_SATURATED)."""
+    return {"head_mean_abs": jnp.median(jnp.abs(mean)), "head_std": jnp.median(jnp.exp(log_std))}
+
+
 # head -> (the std head's floor, 0 = the clipped log-std; the log-prob tail threshold)
 POLICY_HEADS = {"clipped": (0.0, None), "acme": (1e-3, 0.999)}
 

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mcep.algos.actors import TanhGaussianPolicy
+from mcep.algos.actors import TanhGaussianPolicy, head_scale
 from mcep.algos.base import (
     Algorithm,
     Batch,
@@ -153,7 +153,7 @@ def make_awac(cfg: AWACConfig) -> Algorithm:
         w = advantage_weights(q_data - v, strength, cfg.max_weight)
         log_prob = policy.log_prob(mean, log_std, batch.actions)
         loss = -(w * log_prob).mean()  # eq. 6
-        return loss, {"actor_loss": loss, "weight_mean": w.mean()}
+        return loss, {"actor_loss": loss, "weight_mean": w.mean(), **head_scale(mean, log_std)}
 
     def eval_policy_loss(actor_params, state: AWACState, batch: Batch, key, strength):
         mean, log_std = dist(actor_params, batch.observations)
@@ -185,7 +185,8 @@ def make_awac(cfg: AWACConfig) -> Algorithm:
             actor_opt=a_opt,
             critic_target=soft_update(state.critic_target, critic, cfg.tau),
         )
-        return state, {**info, "actor_loss": pinfo["actor_loss"]}
+        head = {k: pinfo[k] for k in ("head_mean_abs", "head_std")}
+        return state, {**info, "actor_loss": pinfo["actor_loss"], **head}
 
     return Algorithm(
         name="awac",

@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mcep.algos.actors import head_scale
 from mcep.algos.awac import advantage_weights, policy_sample_parts
 from mcep.algos.base import (
     Algorithm,
@@ -136,13 +137,7 @@ def make_crr(cfg: CRRConfig) -> Algorithm:
         adv = advantage(mean, log_std, state.critic, batch, key, q_data)
         w = advantage_weights(adv, strength, cfg.max_weight)  # CRR eq. 3, f = exp
         loss = -(w * policy.log_prob(mean, log_std, batch.actions)).mean()
-        # the head's scale on the batch, watched: a tanh-Gaussian whose pre-tanh mean and std
-        # run off to thousands deploys max_action * tanh(mean) at the bound in every dimension
-        head = {
-            "head_mean_abs": jnp.median(jnp.abs(mean)),
-            "head_std": jnp.median(jnp.exp(log_std)),
-        }
-        return loss, {"actor_loss": loss, "weight_mean": w.mean(), **head}
+        return loss, {"actor_loss": loss, "weight_mean": w.mean(), **head_scale(mean, log_std)}
 
     def update(state: CRRState, batch: Batch, key: jax.Array, step: jax.Array):
         k_critic, k_actor = jax.random.split(key)
