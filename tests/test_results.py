@@ -472,6 +472,8 @@ def test_humanoid_comparison_names_diverged_seeds(tmp_path):
     assert "- humanoid-medium-v5: not supported (TD3BC-MCEP diverged on every seed, 1 of 1)." in (
         finding(load_jobs(root))
     )
+    (root / "td3bc0").rename(tmp_path / "aside-td3bc")  # nothing else ran: still not supported
+    assert "- humanoid-medium-v5: not supported (TD3BC-MCEP diverged" in finding(load_jobs(root))
 
 
 def test_humanoid_comparison_cautions_about_jobs_without_an_action_bound(tmp_path):

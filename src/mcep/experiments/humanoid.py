@@ -163,9 +163,8 @@ ALGO_LABEL = {"bc-10": "10%-BC", "td3bc": "TD3BC", "crr": "CRR", "iql": "IQL",
               "td3bc-mcep": "TD3BC-MCEP"}  # fmt: skip
 DIVERGED_NOTE = (
     '"diverged (N)", after or instead of a cell: the divergence guard stopped N seeds of the '
-    "cell's jobs (their |mean Q| "
-    "went past what the data's returns allow); those seeds are left out of every mean, and "
-    "the section Diverged seeds names them."
+    "cell's jobs (their |mean Q| went past what the data's returns allow); those seeds are "
+    "left out of every mean, and the section Diverged seeds names them."
 )
 
 
@@ -284,7 +283,7 @@ def finding(jobs: dict) -> str:
         lost = [k for k in gone if k not in means]  # every seed diverged
         missing = [k for k in COLUMNS if k not in means and k not in lost]
         missing.remove("TD3BC-MCEP target")
-        if "TD3BC-MCEP" in lost and means:
+        if "TD3BC-MCEP" in lost:
             lines.append(
                 f"- humanoid-{kind}-v5: not supported (TD3BC-MCEP diverged on every seed, "
                 f"{gone['TD3BC-MCEP'][0]} of {gone['TD3BC-MCEP'][1]})."
