@@ -151,7 +151,7 @@ def test_a_saturated_policy_head_is_named_once_per_seed():
     rows = [{"step": 1000, "seed": 0, "head_mean_abs": 0.7},
             {"step": 1000, "seed": 1, "head_mean_abs": HEAD_SATURATED + 1.1}]  # fmt: skip
     (first,) = saturated_heads(rows, warned)
-    assert first.startswith("seed 1: the target policy's pre-tanh mean reached |11.1|")
+    assert first.startswith("seed 1: the target policy's pre-tanh |mean| reached 11.1 (")
     assert "by step 1000" in first and "--normalize-states" in first
     later = [{**rows[1], "step": 2000}, {"step": 2000, "seed": 0, "critic_loss": 1.0}]
     assert saturated_heads(later, warned) == []  # seed 1 once; a row without the head: nothing
@@ -166,7 +166,7 @@ def test_train_warns_of_a_saturated_head(hopper_random, tmp_path, capsys, monkey
             "--eval-every", 40, "--out", tmp_path / "crr", "--seeds", 0, 1, *TINY]  # fmt: skip
     code, _, err = run_cli(args, capsys)
     assert code == 0, err
-    lines = [ln for ln in err.splitlines() if "pre-tanh mean reached" in ln]
+    lines = [ln for ln in err.splitlines() if "pre-tanh |mean| reached" in ln]
     assert [ln.split(": ")[3] for ln in lines] == ["seed 0", "seed 1"]  # once each, not per row
     rows = strict_rows(tmp_path / "crr" / "metrics.jsonl")
     assert all(r["head_std"] > 0 for r in rows if "critic_loss" in r)

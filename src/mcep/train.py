@@ -319,7 +319,7 @@ def saturated_heads(rows: list[dict], warned: set[int]) -> list[str]:
             continue
         warned.add(seed)
         found.append(
-            f"seed {seed}: the target policy's pre-tanh mean reached |{head:.3g}| (median over "
+            f"seed {seed}: the target policy's pre-tanh |mean| reached {head:.3g} (median over "
             f"a batch) by step {r['step']}: its deployed actions sit at the action bound; on "
             "observations of very different scales, --normalize-states keeps the head in range"
         )
