@@ -248,3 +248,41 @@ def test_every_committed_sweep_file_loads():
         out, jobs = load_sweep(f)
         assert jobs and str(out).startswith("runs/")
         assert all(Path(j.config.run.dataset).name.endswith("-v5.hdf5") for j in jobs)
+
+
+def test_the_humanoid_sweep_holds_the_papers_settings():
+    """configs/sweeps/humanoid-v5.toml against the paper's Humanoid table (issue 15): per
+    dataset TD3BC-MCEP's target alpha and alpha^e, TD3BC's alpha, IQL's beta = 1 / lambda;
+    states standardised for IQL and CRR (checks under results/humanoid-v5/checks/)."""
+    from collections import defaultdict
+    from pathlib import Path
+
+    _, jobs = load_sweep(Path(__file__).parents[1] / "configs" / "sweeps" / "humanoid-v5.toml")
+    cells = defaultdict(list)
+    for j in jobs:
+        kind = Path(j.config.run.dataset).stem.removeprefix("humanoid-").removesuffix("-v5")
+        cells[(kind, j.config.algo)].append(j.config)
+    kinds = ("medium", "medium-replay", "medium-expert")
+    algos = ("td3bc-mcep", "td3bc", "iql", "bc-10", "crr")
+    assert set(cells) == {(k, a) for k in kinds for a in algos}
+    for configs in cells.values():  # one job per seed, 0 1 2, each 300k updates
+        assert sorted(c.run.seeds for c in configs) == [(0,), (1,), (2,)]
+        assert {c.run.steps for c in configs} == {300_000}
+
+    def one(kind, algo):
+        (p,) = {c.params for c in cells[(kind, algo)]}  # the seeds share every setting
+        return p
+
+    for kind, target, evaluation, plain, beta in [
+        ("medium", 0.5, (3.0,), 1.0, 1.0),
+        ("medium-replay", 1.0, (10.0,), 0.5, 10.0),
+        ("medium-expert", 0.5, (3.0,), 2.0, 10.0),
+    ]:
+        mcep = one(kind, "td3bc-mcep")
+        assert (mcep.alpha_target, mcep.alpha_eval) == (target, evaluation)
+        assert one(kind, "td3bc").alpha_target == plain
+        iql = one(kind, "iql")
+        assert (iql.expectile, iql.beta_target, iql.normalize_states) == (0.6, beta, True)
+        crr = one(kind, "crr")
+        assert (crr.beta_target, crr.normalize_states, crr.policy_head) == (1.0, True, "acme")
+        assert one(kind, "bc-10").actor_lr == 1e-3
