@@ -79,7 +79,9 @@ class CRRConfig:
     """Upper clip of the weights exp(A / beta) (Acme's ratio_upper_bound)."""
     normalize_states: bool = False
     """Standardise observations with the dataset's mean and std (the MCEP paper's CRR does
-    not)."""
+    not). Needed where raw observation scales differ by orders of magnitude: on raw
+    Humanoid-v5 states (contact forces in the thousands) the policy's pre-tanh mean runs off
+    within a few thousand updates and its actions sit at the bound (mcep train warns)."""
     policy_head: Literal["clipped", "acme"] = "acme"
     """The policies' tanh-Gaussian: "clipped" = log-std clipped to [-20, 2] (AWAC's here);
     "acme" = Acme's: std = softplus(x) + 1e-3, and dataset actions beyond 0.999 of the bound
