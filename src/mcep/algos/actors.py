@@ -85,6 +85,9 @@ def deterministic_actor(hidden: Sequence[int]) -> BoundActor:
     return BoundActor(lambda spec: DeterministicActor(spec.act_dim, hidden, spec.max_action))
 
 
+HEAD_KEYS = ("head_mean_abs", "head_std")  # the keys of head_scale
+
+
 def head_scale(mean: jax.Array, log_std: jax.Array) -> dict[str, jax.Array]:
     """A tanh-Gaussian head's scale on a batch, for metrics.jsonl: the medians over states and
     dimensions of the pre-tanh |mean| and std. A head whose mean runs off to the tens deploys

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mcep.algos.actors import TanhGaussianPolicy, head_scale
+from mcep.algos.actors import HEAD_KEYS, TanhGaussianPolicy, head_scale
 from mcep.algos.base import (
     Algorithm,
     Batch,
@@ -185,7 +185,7 @@ def make_awac(cfg: AWACConfig) -> Algorithm:
             actor_opt=a_opt,
             critic_target=soft_update(state.critic_target, critic, cfg.tau),
         )
-        head = {k: pinfo[k] for k in ("head_mean_abs", "head_std")}
+        head = {k: pinfo[k] for k in HEAD_KEYS}
         return state, {**info, "actor_loss": pinfo["actor_loss"], **head}
 
     return Algorithm(

@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mcep.algos.actors import head_scale
+from mcep.algos.actors import HEAD_KEYS, head_scale
 from mcep.algos.awac import advantage_weights, policy_sample_parts
 from mcep.algos.base import (
     Algorithm,
@@ -158,9 +158,7 @@ def make_crr(cfg: CRRConfig) -> Algorithm:
         return state, {
             **info,
             "actor_loss": pinfo["actor_loss"],
-            "weight_mean": pinfo["weight_mean"],
-            "head_mean_abs": pinfo["head_mean_abs"],
-            "head_std": pinfo["head_std"],
+            **{k: pinfo[k] for k in ("weight_mean", *HEAD_KEYS)},
         }
 
     return Algorithm(

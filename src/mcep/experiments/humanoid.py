@@ -173,11 +173,10 @@ def _cell(rows: list[dict], role: str, which: str, key: str) -> str:
     stopped seeds, "diverged (N)" (alone when no seed is left)."""
     vals = _values(rows, role, which, key)
     gone = len(diverged_seeds(rows))
+    text = cell(vals, 0 if key == "return_mean" else 1)
     if not gone:
-        return cell(vals, 0 if key == "return_mean" else 1)
-    if not vals:
-        return f"diverged ({gone})"
-    return f"{cell(vals, 0 if key == 'return_mean' else 1)}; diverged ({gone})"
+        return text
+    return f"{text}; diverged ({gone})" if vals else f"diverged ({gone})"
 
 
 def comparison_table(jobs: dict, which: str, key: str) -> str:
@@ -190,9 +189,10 @@ def comparison_table(jobs: dict, which: str, key: str) -> str:
     return markdown_table(["dataset", *COLUMNS], rows)
 
 
-def _seed_count(rows: list[dict]) -> int:
-    """How many seeds a cell's jobs ran (healthy and diverged)."""
-    return len({r["seed"] for r in rows if "policy" in r or r.get("event") == "diverged"})
+def _stopped(rows: list[dict]) -> tuple[int, int]:
+    """(seeds the divergence guard stopped, seeds a cell's jobs ran, healthy and diverged)."""
+    ran = {r["seed"] for r in rows if "policy" in r or r.get("event") == "diverged"}
+    return len(diverged_seeds(rows)), len(ran)
 
 
 def diverged_section(jobs: dict) -> str:
@@ -207,10 +207,8 @@ def diverged_section(jobs: dict) -> str:
                     f"seed {s} at update {r['step']} ({r['reason']})"
                     for s, r in sorted(gone.items())
                 )
-                lines.append(
-                    f"- humanoid-{kind}-v5, {label}: {len(gone)} of {_seed_count(rows)} seeds "
-                    f"diverged: {what}."
-                )
+                n, ran = _stopped(rows)
+                lines.append(f"- humanoid-{kind}-v5, {label}: {n} of {ran} seeds diverged: {what}.")
     return "\n".join(lines) if lines else "No seed diverged."
 
 
@@ -278,8 +276,8 @@ def finding(jobs: dict) -> str:
             vals = _values(rows, role, "last", "normalized_score")
             if vals:
                 means[label], counts[label] = mean_stderr(vals), len(vals)
-            if diverged_seeds(rows):
-                gone[label] = (len(diverged_seeds(rows)), _seed_count(rows))
+            if (stop := _stopped(rows))[0]:
+                gone[label] = stop
         lost = [k for k in gone if k not in means]  # every seed diverged
         missing = [k for k in COLUMNS if k not in means and k not in lost]
         missing.remove("TD3BC-MCEP target")
@@ -324,9 +322,9 @@ def finding(jobs: dict) -> str:
     # medium-replay is not part of the finding, but its divergences are worth a line
     found = []
     for algo, label in ALGO_LABEL.items():
-        rows = jobs.get(("medium-replay", algo), [])
-        if diverged_seeds(rows):
-            found.append(f"{label} on {len(diverged_seeds(rows))} of {_seed_count(rows)} seeds")
+        n, ran = _stopped(jobs.get(("medium-replay", algo), []))
+        if n:
+            found.append(f"{label} on {n} of {ran} seeds")
     if found:
         lines.append(
             "- humanoid-medium-replay-v5 (not part of the paper's finding): diverged: "
@@ -505,13 +503,13 @@ def unscaled_jobs(root: Path) -> list[Path]:
 
 def write_comparison(root: Path) -> list[Path]:
     jobs = load_jobs(root)
+    gone = {k: diverged_seeds(v) for k, v in jobs.items()}  # once per cell, not per row
     healthy = {  # the rows of the seeds the divergence guard did not stop
-        k: [r for r in v if "policy" in r and r["seed"] not in diverged_seeds(v)]
-        for k, v in jobs.items()
+        k: [r for r in v if "policy" in r and r["seed"] not in gone[k]] for k, v in jobs.items()
     }
     steps = sorted({final_step(r) for r in healthy.values()} - {None})
     seeds = {k: n for k, v in healthy.items() if (n := len({r["seed"] for r in v}))}
-    stopped = sum(len(diverged_seeds(v)) for v in jobs.values())
+    stopped = sum(len(g) for g in gone.values())
     every = [r for rows in jobs.values() for r in rows]
     sources = reference_sources(every)
     refs = "Humanoid-v5 and its own reference scores (random and our expert SAC policy)"
