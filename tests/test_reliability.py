@@ -144,6 +144,21 @@ def test_a_diverged_q_reads_above_its_bound():
     assert exceeds_phrase(6960.04, 6960.01) == "|q_mean| 6960.04 exceeds the bound 6960.01"
 
 
+def test_an_old_reason_with_equal_digits_reads_just_past_the_bound():
+    from mcep.report import diverged_note, reason_text
+
+    old = {"step": 9, "seed": 1, "event": "diverged",
+           "reason": "|q_mean| 6.96e+03 exceeds the bound 6.96e+03"}  # fmt: skip
+    assert reason_text(old) == "|q_mean| just past the bound 6.96e+03"
+    new = dict(old, reason="|q_mean| 7.1e+03 exceeds the bound 6.96e+03")
+    assert reason_text(new) == new["reason"]  # digits that differ stand as recorded
+    assert reason_text(dict(old, reason="q_mean not finite")) == "q_mean not finite"
+    assert diverged_note([old]) == (
+        "Diverged, left out of every mean: "
+        "seed 1 at step 9 (|q_mean| just past the bound 6.96e+03)."
+    )
+
+
 def test_a_saturated_policy_head_is_named_once_per_seed():
     from mcep.train import HEAD_SATURATED, saturated_heads
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,6 +75,17 @@ def diverged_seeds(rows: list[dict]) -> dict[int, dict]:
     return {r["seed"]: r for r in rows if r.get("event") == "diverged"}
 
 
+def reason_text(row: dict) -> str:
+    """A diverged row's reason, as a reader should see it. Runs before the guard printed
+    enough digits recorded "|q_mean| 6.96e+03 exceeds the bound 6.96e+03" (Q and bound equal
+    to 3 digits): that reads "|q_mean| just past the bound 6.96e+03"."""
+    reason = str(row.get("reason", ""))
+    m = re.fullmatch(r"\|q_mean\| (\S+) exceeds the bound (\S+)", reason)
+    if m and m[1] == m[2]:
+        return f"|q_mean| just past the bound {m[2]}"
+    return reason
+
+
 def every_seed_diverged(rows: list[dict], seeds) -> bool:
     """Whether the divergence guard stopped every one of ``seeds`` (a run that is then over,
     with no healthy final policy); False for no seeds."""
@@ -85,7 +97,7 @@ def diverged_note(rows: list[dict]) -> str:
     found = diverged_seeds(rows)
     if not found:
         return ""
-    parts = [f"seed {s} at step {r['step']} ({r['reason']})" for s, r in sorted(found.items())]
+    parts = [f"seed {s} at step {r['step']} ({reason_text(r)})" for s, r in sorted(found.items())]
     return "Diverged, left out of every mean: " + "; ".join(parts) + "."
 
 

@@ -38,6 +38,7 @@ from mcep.report import (
     markdown_table,
     mean_stderr,
     read_metrics,
+    reason_text,
     reference_sources,
     span_phrase,
     steps_phrase,
@@ -204,7 +205,7 @@ def diverged_section(jobs: dict) -> str:
             gone = diverged_seeds(rows)
             if gone:
                 what = "; ".join(
-                    f"seed {s} at update {r['step']} ({r['reason']})"
+                    f"seed {s} at update {r['step']} ({reason_text(r)})"
                     for s, r in sorted(gone.items())
                 )
                 n, ran = _stopped(rows)
