@@ -844,3 +844,43 @@ def test_readme_block_carries_the_verdicts_of_the_claim_pages(tmp_path):
     plain.parent.mkdir()
     plain.write_text("# no block\n")
     assert write_readme_summary(plain, root) is None and plain.read_text() == "# no block\n"
+
+
+def test_crr_page_tables_where_the_policy_acts_at_the_bound(tmp_path):
+    from mcep.experiments.humanoid import write_comparison
+
+    root = tmp_path / "humanoid-v5"
+    crr = {"algo": "crr", "dataset": "data/humanoid-medium-v5.hdf5", "beta_target": 1.0,
+           "steps": 30, "seeds": [0]}  # fmt: skip
+    _write_job(root / "checks" / "crr-states" / "raw", crr,
+               [_row(10, 0, "target", 1.0, -1.0, 60.0, "beta")])  # fmt: skip
+    page = root / "checks" / "crr-raw-states.md"
+    write_comparison(root)
+    assert "acts at the action bound" not in page.read_text()  # no head check committed
+    head = {
+        "run": "runs/humanoid-v5/x", "step": 300000, "dataset": "data/humanoid-medium-v5.hdf5",
+        "normalize_states": True, "states": 8192, "env_id": "Humanoid-v5",
+        "action_names": ["abdomen_y", "abdomen_z", "right_hip_x"], "at_bound": "|a| >= 0.995 * 0.4",
+        "data_at_bound": [0.0, 0.01, 0.0018], "states_with_a_data_dim_at_bound": 0.047,
+        "policies": [
+            {"seed": 0, "policy": "target", "strength": 1.0,
+             "deployed_at_bound": [0.5, 0.9, 0.966], "sample_at_bound": [0.2, 0.3, 0.79],
+             "states_with_a_deployed_dim_at_bound": 0.97},
+            {"seed": 1, "policy": "target", "strength": 1.0, "deployed_at_bound": [0.0, 0.1, 0.4],
+             "sample_at_bound": [0.0, 0.0, 0.1], "states_with_a_deployed_dim_at_bound": 0.45},
+        ],
+    }  # fmt: skip
+    (root / "checks" / "crr-head").mkdir(parents=True)
+    (root / "checks" / "crr-head" / "x.json").write_text(json.dumps(head))
+    write_comparison(root)
+    text = page.read_text()
+    assert "## Where the policy acts at the action bound" in text
+    assert "a fixed sample of 8192" in text and "(|a| >= 0.995 * 0.4)" in text
+    # 0.5 is not more than half: only dims 1 and 2 are named, each with its three shares
+    assert (
+        "| humanoid-medium-v5 | standardised | 0 | target | 300000 | 97.0% | 4.7% | 1 abdomen_z: "
+        "90.0% / 30.0% / 1.0%; 2 right_hip_x: 96.6% / 79.0% / 0.2% |" in text
+    )
+    assert (
+        "| humanoid-medium-v5 | standardised | 1 | target | 300000 | 45.0% | 4.7% | none |" in text
+    )

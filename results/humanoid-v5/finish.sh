@@ -4,8 +4,9 @@
 # whose records up to there are its result: results/job_state.py) and whose files are not here
 # yet, copy its small files (config.json, run.json, metrics.jsonl; no checkpoints) and, for a
 # finished CRR job, evaluate its final checkpoint with inference-time argmax selection (the
-# paper's CRR-Argmax) into inference/<job>.jsonl. It leaves the tables alone: run `make results`
-# after it. Safe to run again: it skips what is done. Run it from the repository root.
+# paper's CRR-Argmax) into inference/<job>.jsonl and check where its policies act at the action
+# bound into checks/crr-head/<job>.json (checks/crr_head.py). It leaves the tables alone: run
+# `make results` after it. Safe to run again: it skips what is done. Run it from the repository root.
 #   MCEP=...  the mcep command (default .venv/bin/mcep)
 #   PY=...    the Python that has mcep (default .venv/bin/python)
 set -e
@@ -35,5 +36,11 @@ for d in runs/humanoid-v5/*/; do
     tmp=$(mktemp)
     for sel in none argmax; do "$M" evaluate "$d" --select $sel --json >> "$tmp"; done
     mkdir -p "$R/inference"; mv "$tmp" "$inf"; echo "$job: inference"
+  fi
+  head=$R/checks/crr-head/$job.json
+  if [ ! -f "$head" ]; then
+    tmp=$(mktemp)
+    "$PY" "$R/checks/crr_head.py" "$d" > "$tmp"
+    mkdir -p "$R/checks/crr-head"; mv "$tmp" "$head"; echo "$job: head at the bound"
   fi
 done

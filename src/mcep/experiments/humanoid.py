@@ -478,7 +478,72 @@ def state_check(root: Path, algo: str) -> str | None:
             ),
         ]
     text = "\n\n".join([*parts, "\n".join(f"- {n}" for n in notes)])
-    return text + "\n"
+    at_bound = head_at_bound(root) if algo == "crr" else None
+    return text + "\n" + (f"\n{at_bound}" if at_bound else "")
+
+
+HEAD_CHECKS = CHECKS / "crr-head"  # crr_head.py's output: one JSON per checkpoint it read
+MOST = 0.5  # a dimension whose deployed action is at the bound on more states than this
+
+
+def _share(x: float) -> str:
+    return f"{100 * x:.1f}%"
+
+
+def head_at_bound(root: Path) -> str | None:
+    """Where the CRR policies of ``root/checks/crr-head/*.json`` (``crr_head.py`` beside them)
+    deploy actions at the action bound, on their datasets' own states, against the data's
+    actions on the same states (None: none committed)."""
+    files = sorted((root / HEAD_CHECKS).glob("*.json"))
+    if not files:
+        return None
+    rows = []
+    for path in files:
+        r = json.loads(path.read_text())
+        names, data = r["action_names"], r["data_at_bound"]
+        states = "standardised" if r.get("normalize_states") else "raw"
+        for p in r["policies"]:
+            deployed, sampled = p["deployed_at_bound"], p["sample_at_bound"]
+            dims = [i for i, v in enumerate(deployed) if v > MOST]
+            which = "; ".join(
+                f"{i} {names[i]}: {_share(deployed[i])} / {_share(sampled[i])} / {_share(data[i])}"
+                for i in dims
+            )
+            rows.append(
+                [
+                    Path(r["dataset"]).stem,
+                    states,
+                    str(p["seed"]),
+                    p["policy"],
+                    str(r["step"]),
+                    _share(p["states_with_a_deployed_dim_at_bound"]),
+                    _share(r["states_with_a_data_dim_at_bound"]),
+                    which or "none",
+                ]
+            )
+    last = f"dims deployed at the bound on > {MOST:.0%} of states: deployed / one sample / data"
+    header = ["dataset", "states", "seed", "policy", "checkpoint", "deployed: some dim at bound",
+              "data: some dim at bound", last]  # fmt: skip
+    first = json.loads(files[0].read_text())
+    return (
+        "\n\n".join(
+            [
+                "## Where the policy acts at the action bound",
+                "On the dataset's own states (a fixed sample of "
+                f"{first['states']}, numpy seed 0), the share on which an action is at the bound "
+                f"({first['at_bound']}): the deployed action max_action * tanh(mean), one sample "
+                "of the policy, and the dataset's action; per dimension (its actuator in the "
+                "environment's model) and for some dimension. A dimension deployed at the bound "
+                "on far more states than the data's actions are is one where the pre-tanh Gaussian "
+                "has grown so wide that tanh piles its mass at both ends, and the mean picks the "
+                "end. "
+                "From `crr-head/` beside this file, made by `crr_head.py` from each run's "
+                "checkpoint.",
+                markdown_table(header, rows),
+            ]
+        )
+        + "\n"
+    )
 
 
 def write_state_checks(root: Path) -> list[Path]:
