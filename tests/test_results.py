@@ -746,6 +746,29 @@ def test_jobs_on_a_remade_dataset_are_named(tmp_path):
     assert "card 2003 episodes, mean return 1435.2; this copy 2005 episodes, 1426.5" in note
     assert "td3bc-mcep" not in note
     assert remade_note({}) == ""
+    # one folder deep (the Humanoid comparison's jobs), with a 10%-BC job that records only the
+    # episodes it filtered from: it joins the copy with that count; all of a dataset's jobs on
+    # one copy are counted, not named
+    flat = tmp_path / "humanoid-v5"
+    for job, facts in (
+        ("td3bc0", {"episodes": 2005, "return_mean": 1426.4991}),
+        ("bc0", {"episodes": 201, "episodes_before_filter": 2005, "return_mean": 3000.0}),
+    ):
+        (flat / job).mkdir(parents=True)
+        (flat / job / "config.json").write_text(
+            json.dumps({"dataset": "data/hopper-medium-v5.hdf5"})
+        )
+        (flat / job / "run.json").write_text(json.dumps({"dataset": facts}))
+    remade = remade_datasets(flat, cards, "*/run.json")
+    assert remade["hopper-medium-v5"]["jobs"] == {(2005, 1426.5): ["td3bc0"], (2005, None): ["bc0"]}
+    assert remade_note(remade).endswith("this copy 2005 episodes, 1426.5: bc0, td3bc0")
+    every = remade_note(remade, {"hopper-medium-v5": 2})
+    assert every.endswith("this copy 2005 episodes, 1426.5: every job on it (2)")
+    # a 10%-BC job on the card's copy is not named
+    (flat / "td3bc0" / "run.json").unlink()
+    facts = {"dataset": {"episodes": 201, "episodes_before_filter": 2003, "return_mean": 9.0}}
+    (flat / "bc0" / "run.json").write_text(json.dumps(facts))
+    assert remade_datasets(flat, cards, "*/run.json") == {}
 
 
 def test_a_cell_whose_seeds_read_different_dataset_copies_is_marked(tmp_path):

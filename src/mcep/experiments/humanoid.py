@@ -30,6 +30,8 @@ from mcep.experiments.table1 import (
     final_step,
     first_legend,
     mark_empty,
+    remade_datasets,
+    remade_note,
     scores,
 )
 from mcep.report import (
@@ -567,7 +569,11 @@ def unscaled_jobs(root: Path) -> list[Path]:
     return found
 
 
-def write_comparison(root: Path) -> list[Path]:
+def write_comparison(root: Path, cards: Path | None = None) -> list[Path]:
+    """Regenerate comparison.md, curves.png and the state checks under ``root`` from its raw
+    files; ``cards``: the datasets' cards (default: results/datasets/ beside ``root``), against
+    which every job that read another copy of its dataset is named."""
+    cards = root.parent / "datasets" if cards is None else cards
     jobs = load_jobs(root)
     gone = {k: diverged_seeds(v) for k, v in jobs.items()}  # once per cell, not per row
     healthy = {  # the rows of the seeds the divergence guard did not stop
@@ -593,6 +599,10 @@ def write_comparison(root: Path) -> list[Path]:
         "Cells: mean +- standard error over seeds (their number in brackets; one seed: no error)."
         + (f" {DIVERGED_NOTE}" if stopped else "")
     )
+    on_each = defaultdict(int)  # dataset -> its jobs, for the note on remade copies
+    for path in root.glob("*/config.json"):
+        on_each[dataset_label(json.loads(path.read_text()))] += 1
+    copies = remade_note(remade_datasets(root, cards, "*/run.json"), on_each)
     unbounded = unscaled_jobs(root)
     caution = (
         f"**Caution: {len(unbounded)} of these jobs ran with every policy acting in [-1, 1]**, "
@@ -622,6 +632,7 @@ def write_comparison(root: Path) -> list[Path]:
             finding(jobs),
             what,
             budget,
+            *(["## Dataset copies", copies] if copies else []),
         ]
     )
     (root / "comparison.md").write_text(text + "\n")

@@ -91,38 +91,46 @@ def data_q_max(config: dict) -> float | None:
 
 def dataset_copy(run_json: Path) -> tuple | None:
     """The copy of its dataset a job read, as its run.json records it: (episodes, mean return
-    to 0.1), or None when the record has no statistics (then it counts as one unknown copy)."""
+    to 0.1), or None when the record has no statistics (then it counts as one unknown copy).
+    A job that kept only its dataset's best episodes (10%-BC's top_fraction) records the
+    statistics of what it kept and the episode count before: (that count, None)."""
     facts = {}
     if run_json.is_file():
         facts = json.loads(run_json.read_text()).get("dataset") or {}
+    if "episodes_before_filter" in facts:
+        return facts["episodes_before_filter"], None
     if "episodes" not in facts:
         return None
     return facts["episodes"], round(facts["return_mean"], 1)
 
 
-def remade_datasets(root: Path, cards: Path) -> dict[str, dict]:
+def remade_datasets(root: Path, cards: Path, runs: str = "*/*/run.json") -> dict[str, dict]:
     """dataset -> what its jobs under ``root`` ran on where that is not the dataset of its card
     in ``cards`` (results/datasets/): {"card": (episodes, mean return), "jobs": {(episodes,
     mean return): [job folder, ...]}}. ``mcep data make`` remakes a dataset byte for byte on
     the CPU kind it was made on; on another one (mcep.cores.cpu_kind) rounding parts the
     trajectories, so a remade copy is another sample of the same recipe. A job's run.json says
-    which copy it read (its episodes and mean return)."""
+    which copy it read (its episodes and mean return). ``runs``: where the jobs' run.json files
+    are under ``root`` (the Humanoid comparison's jobs sit one folder deep)."""
     out: dict[str, dict] = {}
-    for run in sorted(root.glob("*/*/run.json")):
+    for run in sorted(root.glob(runs)):
         name = dataset_label(json.loads((run.parent / "config.json").read_text()))
         card_path, got = cards / f"{name}.json", dataset_copy(run)
         if not card_path.is_file() or got is None:
             continue
         card = json.loads(card_path.read_text())
         want = (card["episodes"], round(card["return_mean"], 1))
-        if got != want:
+        if got[0] != want[0] or got[1] not in (None, want[1]):
             entry = out.setdefault(name, {"card": want, "jobs": defaultdict(list)})
-            entry["jobs"][got].append(f"{run.parent.parent.name}/{run.parent.name}")
+            entry["jobs"][got].append(str(run.parent.relative_to(root)))
     return out
 
 
-def remade_note(remade: dict[str, dict]) -> str:
-    """The paragraph that names the jobs of :func:`remade_datasets` ("" when there are none)."""
+def remade_note(remade: dict[str, dict], every: dict[str, int] | None = None) -> str:
+    """The paragraph that names the jobs of :func:`remade_datasets` ("" when there are none).
+    A job that records only its episode count (10%-BC's) joins the copy with that count.
+    ``every``: dataset -> how many jobs ran on it; a copy all of them read is named by that
+    count rather than job by job."""
     if not remade:
         return ""
     lines = [
@@ -135,10 +143,22 @@ def remade_note(remade: dict[str, dict]) -> str:
     ]
     for name, entry in sorted(remade.items()):
         (ce, cm) = entry["card"]
-        for (e, m), jobs in sorted(entry["jobs"].items()):
+        means: dict[int, float | None] = {}  # episodes -> the copy's mean return
+        named: dict[int, list[str]] = defaultdict(list)
+        for (e, m), jobs in entry["jobs"].items():
+            if m is not None or e not in means:
+                means[e] = m
+            named[e] += jobs
+        for e, jobs in sorted(named.items()):
+            m = means[e]
+            copy = f"{e} episodes" + (f", {m:.1f}" if m is not None else "")
+            who = (
+                f"every job on it ({len(jobs)})"
+                if every is not None and every.get(name) == len(jobs)
+                else ", ".join(jobs)
+            )
             lines.append(
-                f"- {name}: card {ce} episodes, mean return {cm:.1f}; this copy {e} episodes, "
-                f"{m:.1f}: {', '.join(jobs)}"
+                f"- {name}: card {ce} episodes, mean return {cm:.1f}; this copy {copy}: {who}"
             )
     return "\n".join(lines)
 
