@@ -907,3 +907,8 @@ def test_crr_page_tables_where_the_policy_acts_at_the_bound(tmp_path):
     assert (
         "| humanoid-medium-v5 | standardised | 1 | target | 300000 | 45.0% | 4.7% | none |" in text
     )
+    assert (
+        "Of the 2 policies checked, 1 deploy some actuator at the bound on more than 50% of the "
+        "states; the data's actions are at the bound on at most 1.0% of the states in any "
+        "actuator." in text
+    )
