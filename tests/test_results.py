@@ -891,6 +891,8 @@ def test_crr_page_tables_where_the_policy_acts_at_the_bound(tmp_path):
              "states_with_a_deployed_dim_at_bound": 0.97},
             {"seed": 1, "policy": "target", "strength": 1.0, "deployed_at_bound": [0.0, 0.1, 0.4],
              "sample_at_bound": [0.0, 0.0, 0.1], "states_with_a_deployed_dim_at_bound": 0.45},
+            {"seed": 2, "policy": "target", "strength": 1.0, "deployed_at_bound": [0.6, 0.9, 1.0],
+             "sample_at_bound": [0.5, 0.8, 0.9], "states_with_a_deployed_dim_at_bound": 1.0},
         ],
     }  # fmt: skip
     (root / "checks" / "crr-head").mkdir(parents=True)
@@ -908,7 +910,7 @@ def test_crr_page_tables_where_the_policy_acts_at_the_bound(tmp_path):
         "| humanoid-medium-v5 | standardised | 1 | target | 300000 | 45.0% | 4.7% | none |" in text
     )
     assert (
-        "Of the 2 policies checked, 1 deploy some actuator at the bound on more than 50% of the "
-        "states; the data's actions are at the bound on at most 1.0% of the states in any "
-        "actuator." in text
+        "Policies checked: 3; deploying some actuator at the bound on more than 50% of the "
+        "states: 2; deploying every actuator there: 1. The data's actions are at the bound on at "
+        "most 1.0% of the states in any actuator." in text
     )

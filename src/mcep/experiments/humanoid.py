@@ -499,7 +499,7 @@ def head_at_bound(root: Path) -> str | None:
     files = sorted((root / HEAD_CHECKS).glob("*.json"))
     if not files:
         return None
-    rows, saturated, data_most = [], 0, 0.0
+    rows, saturated, every, data_most = [], 0, 0, 0.0
     for path in files:
         r = json.loads(path.read_text())
         names, data = r["action_names"], r["data_at_bound"]
@@ -509,6 +509,7 @@ def head_at_bound(root: Path) -> str | None:
             deployed, sampled = p["deployed_at_bound"], p["sample_at_bound"]
             dims = [i for i, v in enumerate(deployed) if v > MOST]
             saturated += bool(dims)
+            every += len(dims) == len(deployed)
             which = "; ".join(
                 f"{i} {names[i]}: {_share(deployed[i])} / {_share(sampled[i])} / {_share(data[i])}"
                 for i in dims
@@ -544,9 +545,10 @@ def head_at_bound(root: Path) -> str | None:
                 "From `crr-head/` beside this file, made by `crr_head.py` from each run's "
                 "checkpoint.",
                 markdown_table(header, rows),
-                f"Of the {len(rows)} policies checked, {saturated} deploy some actuator at the "
-                f"bound on more than {MOST:.0%} of the states; the data's actions are at the "
-                f"bound on at most {_share(data_most)} of the states in any actuator.",
+                f"Policies checked: {len(rows)}; deploying some actuator at the bound on more "
+                f"than {MOST:.0%} of the states: {saturated}; deploying every actuator there: "
+                f"{every}. The data's actions are at the bound on at most {_share(data_most)} of "
+                "the states in any actuator.",
             ]
         )
         + "\n"
