@@ -4,8 +4,9 @@
 # whose records up to there are its result: results/job_state.py) and whose files are not here
 # yet, copy its small files (config.json, run.json, metrics.jsonl; no checkpoints) and, for a
 # finished CRR job, evaluate its final checkpoint with inference-time argmax selection (the
-# paper's CRR-Argmax) into inference/<job>.jsonl and check where its policies act at the action
-# bound into checks/crr-head/<job>.json (checks/crr_head.py). It leaves the tables alone: run
+# paper's CRR-Argmax) into inference/<job>.jsonl, and for every CRR job check where its policies
+# act at the action bound (on its newest checkpoint) into checks/crr-head/<job>.json
+# (checks/crr_head.py). It leaves the tables alone: run
 # `make results` after it. Safe to run again: it skips what is done. Run it from the repository root.
 #   MCEP=...  the mcep command (default .venv/bin/mcep)
 #   PY=...    the Python that has mcep (default .venv/bin/python)
@@ -30,13 +31,15 @@ for d in runs/humanoid-v5/*/; do
     echo "$job: small files"
   fi
   case $job in algo=crr__*) ;; *) continue ;; esac
-  [ "$state" = finished ] || continue   # every seed diverged: no final policy to evaluate
   inf=$R/inference/$job.jsonl
-  if [ ! -f "$inf" ]; then
+  # a job whose every seed diverged has no final policy to evaluate
+  if [ "$state" = finished ] && [ ! -f "$inf" ]; then
     tmp=$(mktemp)
     for sel in none argmax; do "$M" evaluate "$d" --select $sel --json >> "$tmp"; done
     mkdir -p "$R/inference"; mv "$tmp" "$inf"; echo "$job: inference"
   fi
+  # the head check reads the newest checkpoint: the final one, or on a diverged job the last
+  # healthy one (the guard writes none after it), so it shows where the policy stood then
   head=$R/checks/crr-head/$job.json
   if [ ! -f "$head" ]; then
     tmp=$(mktemp)
