@@ -891,7 +891,7 @@ def test_crr_page_tables_where_the_policy_acts_at_the_bound(tmp_path):
              "states_with_a_deployed_dim_at_bound": 0.97},
             {"seed": 1, "policy": "target", "strength": 1.0, "deployed_at_bound": [0.0, 0.1, 0.4],
              "sample_at_bound": [0.0, 0.0, 0.1], "states_with_a_deployed_dim_at_bound": 0.45},
-            {"seed": 2, "policy": "target", "strength": 1.0, "deployed_at_bound": [0.6, 0.9, 1.0],
+            {"seed": 2, "policy": "target", "strength": 1e6, "deployed_at_bound": [0.6, 0.9, 1.0],
              "sample_at_bound": [0.5, 0.8, 0.9], "states_with_a_deployed_dim_at_bound": 1.0},
         ],
     }  # fmt: skip
@@ -903,12 +903,14 @@ def test_crr_page_tables_where_the_policy_acts_at_the_bound(tmp_path):
     assert "a fixed sample of 8192" in text and "(|a| >= 0.995 * 0.4)" in text
     # 0.5 is not more than half: only dims 1 and 2 are named, each with its three shares
     assert (
-        "| humanoid-medium-v5 | standardised | 0 | target | 300000 | 97.0% | 4.7% | 1 abdomen_z: "
-        "90.0% / 30.0% / 1.0%; 2 right_hip_x: 96.6% / 79.0% / 0.2% |" in text
+        "| humanoid-medium-v5 | standardised | 0 | target (beta 1) | 300000 | 97.0% | 4.7% | "
+        "1 abdomen_z: 90.0% / 30.0% / 1.0%; 2 right_hip_x: 96.6% / 79.0% / 0.2% |" in text
     )
     assert (
-        "| humanoid-medium-v5 | standardised | 1 | target | 300000 | 45.0% | 4.7% | none |" in text
+        "| humanoid-medium-v5 | standardised | 1 | target (beta 1) | 300000 | 45.0% | 4.7% | none |"
+        in text
     )
+    assert "| 2 | target (beta 1e+06) | 300000 | 100.0% | 4.7% | 0 abdomen_y: 60.0% / 50.0%" in text
     assert (
         "Policies checked: 3; deploying some actuator at the bound on more than 50% of the "
         "states: 2; deploying every actuator there: 1. The data's actions are at the bound on at "

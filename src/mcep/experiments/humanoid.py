@@ -519,7 +519,7 @@ def head_at_bound(root: Path) -> str | None:
                     Path(r["dataset"]).stem,
                     states,
                     str(p["seed"]),
-                    p["policy"],
+                    f"{p['policy']} (beta {p['strength']:g})",
                     str(r["step"]),
                     _share(p["states_with_a_deployed_dim_at_bound"]),
                     _share(r["states_with_a_data_dim_at_bound"]),
